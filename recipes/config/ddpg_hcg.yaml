@@ -1,0 +1,61 @@
+# Default recipe config. Every default equals the baselines HER value (one worker) unless
+# marked otherwise; see docs/method.md and ../shared facts for the sources.
+seed: 0
+device: cpu
+threads: 1            # torch intra-op threads of the learner process
+resume: null          # path of a run folder (or its checkpoint/) to continue
+
+env:
+  name: FetchReach-v4
+  num_workers: 1      # env worker processes; > 1 uses MultiSyncCollector
+
+replay:
+  kind: her           # her (the next issue adds hcg and makes it the default)
+  strategy: future    # future | final | episode | random
+  replay_k: 4         # relabel probability 1 - 1/(1+k) = 0.8
+  size: 1000000       # transitions (rounded down to whole episodes)
+  storage: tensor     # tensor (RAM) | memmap (files in the run folder)
+
+model:
+  hidden: [256, 256, 256]
+  goal_input: absolute  # absolute | relative | both
+  norm_eps: 0.01
+  norm_clip: 5.0
+  clip_obs: 200.0
+
+optim:
+  actor_lr: 0.001
+  critic_lr: 0.001
+  polyak: 0.95
+  gamma: null         # null: 1 - 1/T (0.98 for Fetch, 0.99 for Hand)
+  action_l2: 1.0
+  clip_return: true   # clip targets to [-1/(1-gamma), 0]
+
+explore:
+  noise_eps: 0.2
+  random_eps: 0.3
+
+trainer:
+  epochs: 50
+  cycles_per_epoch: 50
+  episodes_per_cycle: 2
+  updates_per_cycle: 40
+  batch_size: 256
+  test_episodes: 10
+  checkpoint_every: 1   # epochs; 0 disables checkpoints
+
+logger:
+  backends: [csv, wandb]
+  wandb_mode: offline   # offline (no account; `wandb sync` later) | online | disabled
+  project: torchrl-hcg
+  run_dir: runs/${env.name}/${replay.kind}/seed${seed}_${now:%Y%m%d-%H%M%S}
+  progress: true
+
+hydra:
+  run:
+    dir: ${logger.run_dir}
+  sweep:
+    dir: multirun/${now:%Y%m%d-%H%M%S}
+    subdir: ${env.name}_${replay.kind}_seed${seed}
+  job:
+    chdir: false

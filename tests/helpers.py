@@ -1,0 +1,44 @@
+"""Synthetic episodes whose values encode where they came from."""
+import torch
+from tensordict import TensorDict
+
+
+def coded_episodes(episode_ids, horizon: int, goal_dim: int = 2) -> TensorDict:
+    """Episodes [n, T] whose post-step achieved goal at step t is (episode id, t + 1, 0, ...)."""
+    ids = torch.as_tensor(episode_ids, dtype=torch.float32)
+    n = ids.numel()
+    t = torch.arange(horizon, dtype=torch.float32)
+    ag_next = torch.zeros(n, horizon, goal_dim)
+    ag_next[..., 0] = ids[:, None]
+    ag_next[..., 1] = t + 1
+    ag = ag_next.clone()
+    ag[..., 1] = t
+    done = torch.zeros(n, horizon, 1, dtype=torch.bool)
+    done[:, -1] = True
+    goal = torch.full((n, horizon, goal_dim), -100.0)
+    obs = torch.stack([ids[:, None].expand(n, horizon), t.expand(n, horizon)], -1)
+    return TensorDict(
+        {
+            "observation": obs,
+            "achieved_goal": ag,
+            "desired_goal": goal,
+            "action": torch.zeros(n, horizon, 2),
+            "next": {
+                "observation": obs,
+                "achieved_goal": ag_next,
+                "desired_goal": goal.clone(),
+                "reward": -torch.ones(n, horizon, 1),
+                "done": done,
+                "truncated": done.clone(),
+                "terminated": torch.zeros(n, horizon, 1, dtype=torch.bool),
+            },
+        },
+        [n, horizon],
+    )
+
+
+def l2_reward(threshold: float = 0.5):
+    def reward(ag, dg):
+        return -((ag - dg).norm(dim=-1, keepdim=True) > threshold).float()
+
+    return reward

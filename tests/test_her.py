@@ -1,0 +1,188 @@
+import pytest
+import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_hcg.data import HERRelabel, HERSampler, make_episode_buffer
+from helpers import coded_episodes, l2_reward
+
+T = 10
+
+
+def _buffer(strategy="future", capacity_eps=8, seed=0, storage="tensor", tmp_path=None, replay_k=4):
+    sampler = HERSampler(strategy, replay_k=replay_k)
+    rb = make_episode_buffer(
+        capacity=capacity_eps * T,
+        horizon=T,
+        sampler=sampler,
+        batch_size=4096,
+        generator=torch.Generator().manual_seed(seed),
+        storage=storage,
+        scratch_dir=tmp_path,
+    )
+    return rb, sampler
+
+
+def _draw(rb, n=4096):
+    b = rb.sample(n)
+    ep_id = b["observation"][:, 0]
+    t = b["observation"][:, 1].long()
+    return b, ep_id, t
+
+
+@pytest.mark.parametrize("storage", ["tensor", "memmap"])
+def test_future_goals_same_episode_inside_window(storage, tmp_path):
+    rb, _ = _buffer(storage=storage, tmp_path=tmp_path)
+    rb.extend(coded_episodes(range(5), T))
+    b, ep_id, t = _draw(rb)
+    goal = b["her_goal"]
+    assert torch.equal(goal[:, 0], ep_id)  # same episode, always
+    t_goal = goal[:, 1].long()  # goal = ag_{t'+1}, t' in [t, T-1]  ->  t_goal in [t+1, T]
+    assert bool((t_goal >= t + 1).all()) and bool((t_goal <= T).all())
+
+
+def test_future_offsets_uniform():
+    rb, _ = _buffer()
+    rb.extend(coded_episodes(range(5), T))
+    counts = torch.zeros(T + 1)
+    n_t0 = 0
+    for _ in range(10):
+        b, _, t = _draw(rb)
+        sel = t == 0
+        n_t0 += int(sel.sum())
+        counts += torch.bincount(b["her_goal"][sel, 1].long(), minlength=T + 1).float()
+    # from t = 0 the goal index t'+1 is uniform over 1..T
+    freq = counts[1:] / n_t0
+    assert counts[0] == 0
+    assert torch.allclose(freq, torch.full((T,), 1.0 / T), atol=0.03)
+
+
+def test_relabel_ratio():
+    rb, sampler = _buffer(replay_k=4)
+    rb.extend(coded_episodes(range(5), T))
+    masks = torch.cat([_draw(rb)[0]["her_mask"] for _ in range(5)])
+    assert sampler.relabel_prob == pytest.approx(0.8)
+    # 20480 Bernoulli(0.8) draws: std 0.0028
+    assert masks.float().mean().item() == pytest.approx(0.8, abs=0.015)
+    # random positions in the batch: both halves relabelled at the same rate
+    half = masks.view(5, -1)[:, :2048].float().mean(), masks.view(5, -1)[:, 2048:].float().mean()
+    assert abs(half[0] - half[1]) < 0.03
+
+
+def test_final_and_episode_strategies():
+    for strategy in ("final", "episode"):
+        rb, _ = _buffer(strategy)
+        rb.extend(coded_episodes(range(3), T))
+        b, ep_id, _ = _draw(rb)
+        assert torch.equal(b["her_goal"][:, 0], ep_id)
+        if strategy == "final":
+            assert bool((b["her_goal"][:, 1] == T).all())
+        else:
+            assert set(b["her_goal"][:, 1].long().unique().tolist()) == set(range(1, T + 1))
+
+
+def test_random_strategy_crosses_episodes():
+    rb, _ = _buffer("random")
+    rb.extend(coded_episodes(range(4), T))
+    b, ep_id, _ = _draw(rb)
+    assert bool((b["her_goal"][:, 0] != ep_id).any())
+
+
+def test_wraparound_evicts_whole_episodes():
+    rb, _ = _buffer(capacity_eps=4)
+    for start in range(0, 10, 2):  # ten episodes in writes of two (e.g. two envs)
+        rb.extend(coded_episodes([start, start + 1], T))
+    stored = rb.storage._storage["observation"][:, 0, 0].tolist()
+    # capacity 4 rows: the last write (8, 9) overwrote rows 0, 1; rows 2, 3 hold 6, 7
+    assert stored == [8.0, 9.0, 6.0, 7.0]
+    for _ in range(3):
+        b, ep_id, t = _draw(rb)
+        assert set(ep_id.long().tolist()) <= {6, 7, 8, 9}
+        assert torch.equal(b["her_goal"][:, 0], ep_id)
+        # each row is one whole episode: time steps 0..T-1 in order
+        assert torch.equal(b["observation"][:, 1], b["index"][:, 1].float())
+
+
+def test_seeded_buffer_is_deterministic():
+    batches = []
+    for seed in (3, 3, 4):
+        rb, _ = _buffer(seed=seed)
+        rb.extend(coded_episodes(range(5), T))
+        batches.append(rb.sample(64))
+    assert torch.equal(batches[0]["index"], batches[1]["index"])
+    assert torch.equal(batches[0]["her_goal"], batches[1]["her_goal"])
+    assert torch.equal(batches[0]["her_mask"], batches[1]["her_mask"])
+    assert not torch.equal(batches[0]["index"], batches[2]["index"])
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="strategy must be one of"):
+        HERSampler("futur")
+    with pytest.raises(ValueError, match="replay_k"):
+        HERSampler(replay_k=-1)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), sampler=HERSampler(), batch_size=4)
+    rb.extend(coded_episodes(range(2), T).reshape(-1))
+    with pytest.raises(ValueError, match="ndim=2"):
+        rb.sample()
+    empty, _ = _buffer()
+    with pytest.raises(RuntimeError, match="empty"):
+        empty.sample(4)
+    with pytest.raises(ValueError, match="capacity"):
+        make_episode_buffer(capacity=5, horizon=10)
+    with pytest.raises(ValueError, match="storage must be"):
+        make_episode_buffer(capacity=50, horizon=10, storage="disk")
+
+
+def test_relabel_transform_rewrites_goal_and_reward():
+    sampler = HERSampler("future")
+    reward = l2_reward(0.5)
+    rb = make_episode_buffer(
+        capacity=10 * T, horizon=T, sampler=sampler, batch_size=512,
+        transform=HERRelabel(reward, sampler=sampler), generator=torch.Generator().manual_seed(0),
+    )
+    rb.extend(coded_episodes(range(5), T))
+    b = rb.sample()
+    m = b["her_mask"]
+    assert m.any() and (~m).any()
+    assert torch.equal(b["desired_goal"][m], b["her_goal"][m])
+    assert bool((b["desired_goal"][~m] == -100).all())  # original goals kept
+    assert torch.equal(b["desired_goal"], b["next", "desired_goal"])
+    assert torch.equal(b["next", "reward"], reward(b["next", "achieved_goal"], b["desired_goal"]))
+    # the goal ag_{t+1} itself (t' = t) is reached: reward 0 exactly there
+    hit = m & (b["her_goal"][:, 1] == b["next", "achieved_goal"][:, 1])
+    assert hit.any() and bool((b["next", "reward"][hit] == 0).all())
+    assert bool((b["next", "reward"][~m] == -1).all())
+
+
+def test_relabel_works_on_sampled_batch_and_checks_rows():
+    sampler = HERSampler("future")
+    rb = make_episode_buffer(capacity=10 * T, horizon=T, sampler=sampler, batch_size=32)
+    rb.extend(coded_episodes(range(3), T))
+    relabel = HERRelabel(l2_reward(), sampler=None)
+    b = relabel(rb.sample())
+    assert torch.equal(b["desired_goal"][b["her_mask"]], b["her_goal"][b["her_mask"]])
+    with pytest.raises(RuntimeError, match="no hindsight goals"):
+        relabel(coded_episodes(range(1), T)[0])
+    bad = coded_episodes(range(2), T)
+    bad["next", "done"][1, 3] = True
+    guarded = make_episode_buffer(capacity=10 * T, horizon=T, sampler=sampler, transform=HERRelabel(l2_reward(), sampler=sampler))
+    with pytest.raises(ValueError, match=r"Rows \[1\] are not single episodes"):
+        guarded.extend(bad)
+
+
+def test_relabel_episodes_for_normaliser():
+    sampler = HERSampler("future", replay_k=1e9)  # relabel (almost) all
+    sampler._rng = torch.Generator().manual_seed(0)
+    eps = coded_episodes([7, 8], T)
+    out = sampler.relabel_episodes(eps, 1000)
+    assert out.shape == torch.Size([1000])
+    assert torch.equal(out["desired_goal"][:, 0], out["observation"][:, 0])
+    assert bool((out["desired_goal"][:, 1] >= out["observation"][:, 1] + 1).all())
+
+
+def test_large_fetch_sized_buffer_samples_without_copy():
+    rb, _ = _buffer(capacity_eps=20_000)  # 200k transitions here; the 1e6 case is in benchmarks
+    rb.extend(coded_episodes(range(64), T))
+    before = rb.storage._storage["observation"].data_ptr()
+    b = rb.sample(256)
+    assert rb.storage._storage["observation"].data_ptr() == before
+    assert b["observation"].data_ptr() != before

@@ -1,0 +1,220 @@
+"""Tests of the FAISS-backed neighbour index over augmented states."""
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_hcg.data.neighbour_index import NeighbourIndex
+from torchrl_hcg.objectives.bounds import augmented_distance
+
+DS, DG = 6, 3
+
+
+def _clustered(m, ds=DS, dg=DG, num_blobs=20, spread=0.5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.randn(num_blobs, ds + dg, generator=g) * 3
+    labels = torch.randint(0, num_blobs, (m,), generator=g)
+    x = centres[labels] + spread * torch.randn(m, ds + dg, generator=g)
+    return x[:, :ds].contiguous(), x[:, ds:].contiguous()
+
+
+def _payload(m, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "action": torch.randn(m, 4, generator=g),
+            "step": torch.arange(m),
+            "success": torch.rand(m, generator=g) > 0.5,
+            "next": {"observation": torch.randn(m, 2, 5, generator=g)},
+        },
+        batch_size=[m],
+    )
+
+
+def _check_invalid_slots_zero(td):
+    inv = ~td["mask"]
+    assert (td["index"][inv] == -1).all()
+    assert torch.isinf(td["distance"][inv]).all()
+    for key in td.keys(include_nested=True, leaves_only=True):
+        if key in ("index", "distance", "mask"):
+            continue
+        assert not td[key][inv].any(), key
+
+
+class TestEmptyAndTiny:
+    def test_empty_build(self):
+        index = NeighbourIndex(num_neighbours=5)
+        index.build(torch.zeros(0, DS), torch.zeros(0, DG), _payload(0))
+        assert index.is_empty and index.num_points == 0 and index.num_clusters == 0
+        assert index.cluster_of_points.shape == (0,)
+        td, cluster = index.query(torch.randn(7, DS), torch.randn(7, DG), return_cluster=True)
+        assert td.batch_size == (7, 5)
+        assert not td["mask"].any()
+        assert td["state"].shape == (7, 5, DS) and td["rel_goal"].shape == (7, 5, DG)
+        assert td["action"].shape == (7, 5, 4) and td["next", "observation"].shape == (7, 5, 2, 5)
+        assert td["success"].dtype == torch.bool
+        _check_invalid_slots_zero(td)
+        assert (cluster == -1).all()
+        assert (index.assign(torch.randn(2, DS), torch.randn(2, DG)) == -1).all()
+        assert not index.exact_query(torch.randn(3, DS), torch.randn(3, DG))["mask"].any()
+
+    def test_never_built(self):
+        index = NeighbourIndex(num_neighbours=3)
+        td = index.query(torch.randn(2, DS), torch.randn(2, DG))
+        assert td.batch_size == (2, 3) and not td["mask"].any()
+
+    def test_below_min_points_is_empty(self):
+        s, g = _clustered(5)
+        index = NeighbourIndex(min_points=10, radius=math.inf)
+        index.build(s, g, _payload(5))
+        assert index.is_empty and index.num_points == 5
+        td = index.query(s, g)
+        assert not td["mask"].any()
+        _check_invalid_slots_zero(td)
+
+    def test_tiny_fewer_points_than_neighbours_and_clusters(self):
+        s, g = _clustered(3)
+        index = NeighbourIndex(num_clusters=64, num_neighbours=8, radius=math.inf)
+        index.build(s, g, _payload(3))
+        assert index.num_clusters == 3 and index.index_type == "flat"
+        td = index.query(s, g)
+        assert td.batch_size == (3, 8)
+        assert td["mask"].sum(-1).tolist() == [3, 3, 3]
+        # each point is its own nearest neighbour at distance 0
+        assert td["index"][:, 0].tolist() == [0, 1, 2]
+        torch.testing.assert_close(td["distance"][:, 0], torch.zeros(3))
+        assert (td["index"][:, 3:] == -1).all()
+        _check_invalid_slots_zero(td)
+
+    def test_single_point(self):
+        index = NeighbourIndex(radius=math.inf)
+        index.build(torch.ones(1, DS), torch.ones(1, DG))
+        assert index.num_clusters == 1
+        td, cluster = index.query(torch.zeros(2, DS), torch.zeros(2, DG), return_cluster=True)
+        assert td["mask"].sum().item() == 2 and cluster.tolist() == [0, 0]
+
+
+class TestQuery:
+    @pytest.fixture(scope="class")
+    def built(self):
+        s, g = _clustered(3000)
+        payload = _payload(3000)
+        index = NeighbourIndex(state_weight=0.7, num_clusters=16, num_neighbours=8, radius=2.0)
+        index.build(s, g, payload)
+        gen = torch.Generator().manual_seed(5)
+        qs = s[:200] + 0.2 * torch.randn(200, DS, generator=gen)
+        qg = g[:200] + 0.2 * torch.randn(200, DG, generator=gen)
+        return index, s, g, payload, qs, qg
+
+    def test_within_radius_and_sorted_by_exact_distance(self, built):
+        index, s, g, _, qs, qg = built
+        td = index.query(qs, qg)
+        assert td.batch_size == (200, 8)
+        mask = td["mask"]
+        assert mask.any(-1).float().mean() > 0.9  # the test is not vacuous
+        d = td["distance"]
+        assert (d[mask] < index.radius).all()
+        # the distance is the exact Eq. 3 distance to the returned neighbour
+        recomputed = augmented_distance(qs, qg, s[td["index"].clamp_min(0)], g[td["index"].clamp_min(0)], 0.7)
+        torch.testing.assert_close(d[mask], recomputed[mask])
+        # sorted ascending, invalid (+inf) slots last
+        assert (d[:, 1:] >= d[:, :-1]).all()
+        _check_invalid_slots_zero(td)
+
+    def test_matches_exact_when_candidates_cover_all(self):
+        s, g = _clustered(30)
+        index = NeighbourIndex(num_neighbours=4, candidate_factor=8, radius=3.0)  # 32 candidates >= 30 points
+        index.build(s, g)
+        qs, qg = s + 0.1, g - 0.1
+        a, b = index.query(qs, qg), index.exact_query(qs, qg)
+        assert torch.equal(a["index"], b["index"])
+        torch.testing.assert_close(a["distance"], b["distance"])
+
+    def test_payload_gathered(self, built):
+        index, s, g, payload, qs, qg = built
+        td = index.query(qs, qg)
+        mask = td["mask"]
+        idx = td["index"][mask]
+        expected = payload[idx]
+        for key in payload.keys(include_nested=True, leaves_only=True):
+            assert torch.equal(td[key][mask], expected[key]), key
+        assert torch.equal(td["step"][mask], idx)
+        assert torch.equal(td["state"][mask], s[idx]) and torch.equal(td["rel_goal"][mask], g[idx])
+
+    def test_exclude(self, built):
+        index, s, g, _, _, _ = built
+        td = index.query(s[:50], g[:50])
+        assert (td["index"][:, 0] == torch.arange(50)).all()
+        td = index.query(s[:50], g[:50], exclude=torch.arange(50))
+        assert not (td["index"] == torch.arange(50)[:, None]).any()
+        td_exact = index.exact_query(s[:50], g[:50], exclude=torch.arange(50))
+        assert not (td_exact["index"] == torch.arange(50)[:, None]).any()
+
+    def test_assign_nearest_centroid(self, built):
+        index, s, g, _, qs, qg = built
+        cluster = index.assign(qs, qg)
+        emb = torch.cat([0.7 * qs, qg], dim=-1)
+        d2 = torch.cdist(emb, index.centroids, compute_mode="donot_use_mm_for_euclid_dist")
+        best = d2.min(-1).values
+        chosen = d2.gather(1, cluster[:, None]).squeeze(1)
+        torch.testing.assert_close(chosen, best)  # equal up to ties
+        assert cluster.dtype == torch.long and cluster.min() >= 0 and cluster.max() < index.num_clusters
+        # cluster_of_points is the assignment of the built points
+        assert torch.equal(index.cluster_of_points, index.assign(s, g))
+        _, c2 = index.query(qs, qg, return_cluster=True)
+        assert torch.equal(c2, cluster)
+
+    def test_determinism_under_seed(self):
+        s, g = _clustered(5000, seed=3)
+        a = NeighbourIndex(num_clusters=32, seed=7)
+        b = NeighbourIndex(num_clusters=32, seed=7)
+        a.build(s, g)
+        b.build(s, g)
+        assert torch.equal(a.cluster_of_points, b.cluster_of_points)
+        assert torch.equal(a.centroids, b.centroids)
+        assert torch.equal(a.query(s[:20], g[:20])["index"], b.query(s[:20], g[:20])["index"])
+
+    def test_bad_inputs(self, built):
+        index = built[0]
+        with pytest.raises(ValueError, match="Ds=6"):
+            index.query(torch.zeros(2, DS + 1), torch.zeros(2, DG))
+        with pytest.raises(ValueError, match="rows"):
+            index.query(torch.zeros(2, DS), torch.zeros(3, DG))
+        fresh = NeighbourIndex()
+        with pytest.raises(ValueError, match="payload"):
+            fresh.build(torch.zeros(4, DS), torch.zeros(4, DG), _payload(5))
+        with pytest.raises(ValueError, match="clash"):
+            fresh.build(torch.zeros(4, DS), torch.zeros(4, DG), TensorDict({"mask": torch.zeros(4)}, [4]))
+        with pytest.raises(ValueError, match="radius"):
+            NeighbourIndex(radius=0.0)
+        with pytest.raises(ValueError, match="num_neighbours"):
+            NeighbourIndex(num_neighbours=0)
+
+
+class TestLarge:
+    def test_ivf_recall_against_exact(self):
+        # 60k clustered 31-d points (28-d state + 3-d goal); IVF forced by flat_max_size
+        m, ds, dg = 60_000, 28, 3
+        s, g = _clustered(m, ds=ds, dg=dg, num_blobs=50, spread=0.5, seed=11)
+        index = NeighbourIndex(num_clusters=64, num_neighbours=8, radius=4.5, flat_max_size=20_000)
+        index.build(s, g)
+        assert index.index_type == "ivf" and index.num_points == m and index.num_clusters == 64
+        assert index.cluster_of_points.shape == (m,)
+        gen = torch.Generator().manual_seed(12)
+        qi = torch.randint(0, m, (256,), generator=gen)
+        qs = s[qi] + 0.1 * torch.randn(256, ds, generator=gen)
+        qg = g[qi] + 0.1 * torch.randn(256, dg, generator=gen)
+        approx = index.query(qs, qg)
+        exact = index.exact_query(qs, qg)
+        assert exact["mask"].sum() > 256 * 4  # plenty of true neighbours to recall
+        hits = 0
+        for i in range(256):
+            a = set(approx["index"][i][approx["mask"][i]].tolist())
+            b = set(exact["index"][i][exact["mask"][i]].tolist())
+            hits += len(a & b)
+        recall = hits / exact["mask"].sum().item()
+        assert recall >= 0.9, f"recall@8 {recall:.4f}"
+        # whatever the IVF returns is valid: within radius and sorted
+        d = approx["distance"]
+        assert (d[approx["mask"]] < 4.5).all() and (d[:, 1:] >= d[:, :-1]).all()

@@ -1,0 +1,227 @@
+"""Hindsight Experience Replay as a TorchRL :class:`~torchrl.data.replay_buffers.Sampler`.
+
+The sampler works on an *episode storage*: a TorchRL tensor storage with two batch
+dimensions ``[num_episodes, T]`` in which every row holds one whole episode (see
+:func:`torchrl_hcg.data.make_episode_buffer`). A transition ``(e, t)`` can then reach
+its own episode's future achieved goals by indexing the same row, episodes from
+different envs or workers never mix, and the buffer's round-robin writer evicts whole
+old episodes at capacity. No bookkeeping is kept per write: the row layout *is* the
+episode index, so writes cost O(new steps).
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.data.replay_buffers.storages import Storage, TensorStorage
+
+logger = logging.getLogger(__name__)
+
+STRATEGIES = ("future", "final", "episode", "random")
+
+
+def _episode_shape(storage: Storage) -> tuple[int, int]:
+    """Returns ``(num_filled_episodes, horizon)`` of an episode storage, or raises."""
+    if not isinstance(storage, TensorStorage):
+        raise TypeError(
+            f"HER samplers need a TorchRL TensorStorage (LazyTensorStorage or "
+            f"LazyMemmapStorage) with ndim=2, got {type(storage).__name__}."
+        )
+    if storage.ndim != 2:
+        raise ValueError(
+            f"HER samplers need an episode storage with ndim=2 (rows are episodes, "
+            f"columns are time steps), got ndim={storage.ndim}. Build the buffer with "
+            f"torchrl_hcg.data.make_episode_buffer(...) or pass "
+            f"LazyTensorStorage(max_size, ndim=2) and dim_extend=0 to the buffer."
+        )
+    if len(storage) == 0:
+        raise RuntimeError("Cannot sample from an empty episode storage.")
+    shape = storage.shape
+    return int(shape[0]), int(shape[1])
+
+
+def read_storage(storage: TensorStorage, key: NestedKey, index: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """Reads one entry of an (initialised) tensor storage at ``index`` without copying the rest.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_hcg.data import make_episode_buffer
+        >>> rb = make_episode_buffer(capacity=20, horizon=5, batch_size=4)
+        >>> _ = rb.extend(TensorDict({"x": torch.arange(10.).view(2, 5)}, [2, 5]))
+        >>> read_storage(rb.storage, "x", (torch.tensor([1]), torch.tensor([2])))
+        tensor([7.])
+    """
+    try:
+        column = storage._storage.get(key)
+    except KeyError as err:
+        raise KeyError(
+            f"Key {key!r} not found in the episode storage; stored keys are "
+            f"{list(storage._storage.keys(True, True))}."
+        ) from err
+    return column[index]
+
+
+class HERSampler(Sampler):
+    """Uniform transition sampler with hindsight goals (Andrychowicz et al., 2017).
+
+    Transitions ``(e, t)`` are drawn uniformly over the stored episodes and time steps
+    (as baselines does). For a fraction ``1 - 1/(1 + replay_k)`` of them, at random
+    positions in the batch, a hindsight goal is drawn by ``strategy``:
+
+    * ``"future"``: a post-step achieved goal ``ag_{t'+1}`` with ``t'`` uniform in
+      ``[t, T-1]`` of the same episode (baselines' ``future``),
+    * ``"final"``: the episode's last achieved goal ``ag_T``,
+    * ``"episode"``: any post-step achieved goal of the same episode,
+    * ``"random"``: any post-step achieved goal of any stored episode.
+
+    The goals and the relabelling mask are returned in the sampler's ``info`` (so a
+    stock :class:`~torchrl.data.TensorDictReplayBuffer` writes them into the batch as
+    ``goal_key``/``mask_key``) and are also kept as :attr:`last_draw` for the
+    :class:`~torchrl_hcg.data.HERRelabel` buffer transform, which TorchRL runs before
+    ``info`` is written. All randomness uses the buffer's generator
+    (``TensorDictReplayBuffer(generator=...)``), so a seeded buffer gives identical batches.
+
+    Args:
+        strategy: one of ``"future"``, ``"final"``, ``"episode"``, ``"random"``.
+        replay_k: ratio of relabelled to original goals; the relabel probability is
+            ``1 - 1/(1 + replay_k)`` (0.8 for the baselines value 4).
+
+    Keyword Args:
+        achieved_goal_key: the post-step achieved goal stored per transition.
+        goal_key: info key of the hindsight goals.
+        mask_key: info key of the relabelling mask.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_hcg.data import HERSampler, make_episode_buffer
+        >>> sampler = HERSampler("future", replay_k=4)
+        >>> rb = make_episode_buffer(capacity=100, horizon=5, sampler=sampler, batch_size=8)
+        >>> ag = torch.rand(4, 5, 2)
+        >>> _ = rb.extend(TensorDict({"desired_goal": torch.zeros(4, 5, 2),
+        ...     "next": {"achieved_goal": ag}}, [4, 5]))
+        >>> batch = rb.sample()
+        >>> batch["her_goal"].shape, batch["her_mask"].dtype
+        (torch.Size([8, 2]), torch.bool)
+    """
+
+    def __init__(
+        self,
+        strategy: str = "future",
+        replay_k: float = 4.0,
+        *,
+        achieved_goal_key: NestedKey = ("next", "achieved_goal"),
+        goal_key: str = "her_goal",
+        mask_key: str = "her_mask",
+    ) -> None:
+        if strategy not in STRATEGIES:
+            raise ValueError(f"HER strategy must be one of {STRATEGIES}, got {strategy!r}.")
+        if replay_k < 0:
+            raise ValueError(f"replay_k must be >= 0, got {replay_k}.")
+        self.strategy = strategy
+        self.replay_k = float(replay_k)
+        self.relabel_prob = 1.0 - 1.0 / (1.0 + self.replay_k)
+        self.achieved_goal_key = achieved_goal_key
+        self.goal_key = goal_key
+        self.mask_key = mask_key
+        self.last_draw: dict[str, torch.Tensor] | None = None
+        self._rng: torch.Generator | None = None
+
+    # ------------------------------------------------------------------ drawing
+    def _generator(self) -> torch.Generator | None:
+        return getattr(self, "_rng", None)
+
+    def _randint(self, high: torch.Tensor | int, size: int) -> torch.Tensor:
+        """Uniform integers in ``[0, high)``; ``high`` may be a tensor (per element)."""
+        u = torch.rand(size, generator=self._generator())
+        return (u * high).long().clamp_max(high - 1)
+
+    def draw_transitions(self, num_episodes: int, horizon: int, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Draws transitions ``(episode, t)`` uniformly."""
+        ep = self._randint(num_episodes, batch_size)
+        t = self._randint(horizon, batch_size)
+        return ep, t
+
+    def draw_goal_times(
+        self, ep: torch.Tensor, t: torch.Tensor, num_episodes: int, horizon: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Draws where each hindsight goal is read: ``(episode, t')`` of ``achieved_goal_key``."""
+        n = ep.shape[0]
+        if self.strategy == "future":
+            offset = self._randint(horizon - t, n)
+            return ep, t + offset
+        if self.strategy == "final":
+            return ep, torch.full_like(t, horizon - 1)
+        if self.strategy == "episode":
+            return ep, self._randint(horizon, n)
+        # random
+        return self._randint(num_episodes, n), self._randint(horizon, n)
+
+    def draw_mask(self, batch_size: int) -> torch.Tensor:
+        return torch.rand(batch_size, generator=self._generator()) < self.relabel_prob
+
+    def hindsight_goals(
+        self, storage: TensorStorage, ep: torch.Tensor, t: torch.Tensor, num_episodes: int, horizon: int
+    ) -> torch.Tensor:
+        """Hindsight goals for transitions ``(ep, t)`` read from ``storage``."""
+        gep, gt = self.draw_goal_times(ep, t, num_episodes, horizon)
+        return read_storage(storage, self.achieved_goal_key, (gep, gt))
+
+    def sample(self, storage: Storage, batch_size: int) -> tuple[tuple[torch.Tensor, torch.Tensor], dict]:
+        num_episodes, horizon = _episode_shape(storage)
+        ep, t = self.draw_transitions(num_episodes, horizon, batch_size)
+        mask = self.draw_mask(batch_size)
+        goals = self.hindsight_goals(storage, ep, t, num_episodes, horizon)
+        info = {self.goal_key: goals, self.mask_key: mask}
+        self.last_draw = dict(info)
+        return (ep, t), info
+
+    def relabel_episodes(self, episodes: TensorDictBase, num_samples: int) -> TensorDictBase:
+        """Samples ``num_samples`` transitions from an in-memory episode batch ``[n, T]``
+        and returns them with hindsight goals written into ``desired_goal`` (for the
+        normaliser statistics, as baselines updates them from relabelled new episodes).
+
+        Only the goal is rewritten; rewards are not recomputed here.
+        """
+        if episodes.ndim != 2:
+            raise ValueError(f"relabel_episodes expects episodes of shape [n, T], got {tuple(episodes.shape)}.")
+        n, horizon = episodes.shape
+        ep, t = self.draw_transitions(n, horizon, num_samples)
+        gep, gt = self.draw_goal_times(ep, t, n, horizon)
+        mask = self.draw_mask(num_samples)
+        out = episodes[ep, t]
+        goals = episodes.get(self.achieved_goal_key)[gep, gt]
+        out.set("desired_goal", torch.where(mask.unsqueeze(-1), goals, out.get("desired_goal")))
+        return out
+
+    # ------------------------------------------------------------------ state
+    def _empty(self) -> None:
+        self.last_draw = None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"strategy": self.strategy, "replay_k": self.replay_k}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if state_dict.get("strategy", self.strategy) != self.strategy:
+            raise ValueError(
+                f"Sampler state is for strategy {state_dict['strategy']!r}, this sampler uses {self.strategy!r}."
+            )
+
+    def dumps(self, path: str | Path) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        (path / "sampler_metadata.json").write_text(json.dumps(self.state_dict()))
+
+    def loads(self, path: str | Path) -> None:
+        path = Path(path) / "sampler_metadata.json"
+        if path.exists():
+            self.load_state_dict(json.loads(path.read_text()))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(strategy={self.strategy!r}, replay_k={self.replay_k})"

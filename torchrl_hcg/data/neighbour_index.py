@@ -1,0 +1,521 @@
+"""FAISS-backed neighbour index over augmented states ``x = (s, g~)`` (Section 3.2).
+
+HCG clusters the augmented states of the replay buffer with K-means and, for a
+next augmented state ``(s_{t+1}, g~)``, looks up up to ``n`` stored experiences
+``(s^i, g~^i, a^i)`` with ``d((s_{t+1}, g~), (s^i, g~^i)) < eps1`` where ``d`` is the
+distance of Eq. 3, ``d = l * ||s - s'|| + ||g~ - g~'||``.
+
+FAISS searches an L2 space, so each point is embedded as ``z = concat(l * s, g~)``.
+With ``a = l * ||s - s'||`` and ``b = ||g~ - g~'||``, ``||z - z'|| = sqrt(a^2 + b^2)``
+and ``sqrt(a^2 + b^2) <= a + b = d <= sqrt(2) * ||z - z'||``: every point within
+``eps1`` of the query under Eq. 3 is also within ``eps1`` in the embedding, and
+the embedded order approximates the Eq. 3 order. The index therefore asks FAISS
+for ``candidate_factor * n`` embedded nearest candidates, reranks them by the
+exact Eq. 3 distance (:func:`~torchrl_hcg.objectives.bounds.augmented_distance`),
+drops those with ``d >= eps1`` and keeps the ``n`` closest.
+
+The caller passes already-normalised states and relative goals (for instance the
+running mean/std normaliser outputs of DDPG+HER).
+
+FAISS threads: this module never calls ``faiss.omp_set_num_threads``; FAISS uses
+whatever the user (or OpenMP's defaults) set.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_hcg.data.neighbour_index import NeighbourIndex
+    >>> g = torch.Generator().manual_seed(0)
+    >>> states, goals = torch.randn(1000, 4, generator=g), torch.randn(1000, 2, generator=g)
+    >>> payload = TensorDict({"action": torch.randn(1000, 3, generator=g)}, batch_size=[1000])
+    >>> index = NeighbourIndex(num_clusters=8, num_neighbours=4, radius=2.0)
+    >>> index.build(states, goals, payload)
+    >>> td, cluster = index.query(states[:5], goals[:5], return_cluster=True)
+    >>> td.batch_size, td["action"].shape, cluster.shape
+    (torch.Size([5, 4]), torch.Size([5, 4, 3]), torch.Size([5]))
+    >>> bool((td["index"][:, 0] == torch.arange(5)).all())  # each point is its own nearest
+    True
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import faiss
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+
+from torchrl_hcg.objectives.bounds import augmented_distance
+
+__all__ = ["NeighbourIndex"]
+
+logger = logging.getLogger(__name__)
+
+_RESERVED_KEYS = ("index", "distance", "mask", "state", "rel_goal")
+
+
+def _as_numpy_f32(x: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().to("cpu", torch.float32).numpy())
+
+
+class NeighbourIndex:
+    """K-means clusters and an ``eps1``-radius neighbour search over ``(s, g~)``.
+
+    Args:
+        state_weight: ``l`` of Eq. 3, the weight of the state distance (``>= 0``).
+            Default ``1.0``: with normalised inputs, states and goals are on the same
+            scale and the paper gives no other value.
+        num_clusters: ``K``, the number of K-means clusters (clamped to the number
+            of points at build time). Default ``64``.
+        num_neighbours: ``n``, the number of neighbours returned per query.
+            Default ``8``.
+        radius: ``eps1`` of Section 3.2; only neighbours with ``d < radius`` are
+            returned. Default ``1.0``: inputs are normalised to unit variance per
+            feature, so ``d < 1`` means the whole augmented state moved by less than
+            one standard deviation of a single feature (``l * ||ds|| + ||dg~||``
+            summed), i.e. "small" relative to the typical spread (two random
+            normalised 28-d augmented states are about ``sqrt(2 * 28) ~ 7.5`` apart),
+            while consecutive steps of a trajectory usually fall inside it. Pass
+            ``math.inf`` to disable the radius.
+        candidate_factor: FAISS returns ``candidate_factor * num_neighbours``
+            embedded-L2 candidates per query, reranked by the exact Eq. 3 distance.
+            Default ``8``: the embedded order differs from the Eq. 3 order (up to a
+            factor ``sqrt(2)``); on clustered 31-d data an exact flat search with 4
+            candidates per neighbour recovered about 94% of the exact Eq. 3 top-8,
+            with 8 about 99%.
+        flat_max_size: up to this many points an exact ``IndexFlatL2`` is used; above
+            it an ``IndexIVFFlat``. Default ``50_000``: an exact flat search over 50k
+            31-d points costs about as much as the default IVF search over 200k
+            (tens of ms per 256-query batch on two cores), so below that size
+            the embedded search is exact at no extra cost.
+        ivf_nlist: number of IVF lists. ``None`` (default) uses ``round(4 * sqrt(M))``,
+            the usual FAISS rule of thumb, clamped so that every list has at least 39
+            training points.
+        ivf_nprobe: number of IVF lists visited per query. Default ``32``: with the
+            default ``nlist`` it visits under 2% of the points at ``M = 200k`` and
+            gave recall@8 about 0.98 against :meth:`exact_query` on clustered 31-d
+            data (nprobe 16: about 0.87), at tens of ms per 256-query batch on two
+            cores.
+        kmeans_niter: K-means iterations. Default ``20``.
+        max_train_points: K-means and IVF training use a random subsample of at most
+            this many points. Default ``100_000``.
+        seed: seed of the K-means initialisation and of the training subsamples;
+            the same data and seed give the same clusters. Default ``0``.
+        min_points: with fewer stored points than this the index is "empty": queries
+            return no valid neighbour and :meth:`assign` returns ``-1``. Default ``1``.
+
+    Attributes set by :meth:`build`: ``states`` ``[M, Ds]``, ``rel_goals`` ``[M, Dg]``,
+    ``payload`` (TensorDict ``[M]`` or ``None``), ``centroids`` ``[K, Ds + Dg]`` in the
+    embedded space, ``cluster_of_points`` ``LongTensor[M]`` (``-1`` when empty).
+
+    Example:
+        >>> import torch
+        >>> index = NeighbourIndex(num_clusters=2, num_neighbours=2, radius=0.5)
+        >>> s = torch.tensor([[0.0], [0.1], [5.0]])
+        >>> g = torch.zeros(3, 1)
+        >>> index.build(s, g)
+        >>> td = index.query(torch.tensor([[0.05]]), torch.zeros(1, 1))
+        >>> td["index"].tolist(), td["mask"].tolist()
+        ([[0, 1]], [[True, True]])
+    """
+
+    def __init__(
+        self,
+        *,
+        state_weight: float = 1.0,
+        num_clusters: int = 64,
+        num_neighbours: int = 8,
+        radius: float = 1.0,
+        candidate_factor: int = 8,
+        flat_max_size: int = 50_000,
+        ivf_nlist: int | None = None,
+        ivf_nprobe: int = 32,
+        kmeans_niter: int = 20,
+        max_train_points: int = 100_000,
+        seed: int = 0,
+        min_points: int = 1,
+    ) -> None:
+        if not (isinstance(state_weight, (int, float)) and state_weight >= 0 and math.isfinite(state_weight)):
+            raise ValueError(f"state_weight must be a finite float >= 0, got {state_weight!r}.")
+        if not (isinstance(radius, (int, float)) and radius > 0):
+            raise ValueError(f"radius (eps1) must be a float > 0 (math.inf allowed), got {radius!r}.")
+        for name, value, lo in (
+            ("num_clusters", num_clusters, 1),
+            ("num_neighbours", num_neighbours, 1),
+            ("candidate_factor", candidate_factor, 1),
+            ("flat_max_size", flat_max_size, 0),
+            ("ivf_nprobe", ivf_nprobe, 1),
+            ("kmeans_niter", kmeans_niter, 1),
+            ("max_train_points", max_train_points, 1),
+            ("min_points", min_points, 1),
+        ):
+            if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {value!r}.")
+        if ivf_nlist is not None and (not isinstance(ivf_nlist, int) or ivf_nlist < 1):
+            raise ValueError(f"ivf_nlist must be None or an int >= 1, got {ivf_nlist!r}.")
+        self.state_weight = float(state_weight)
+        self.requested_num_clusters = num_clusters
+        self.num_neighbours = num_neighbours
+        self.radius = float(radius)
+        self.candidate_factor = candidate_factor
+        self.flat_max_size = flat_max_size
+        self.ivf_nlist = ivf_nlist
+        self.ivf_nprobe = ivf_nprobe
+        self.kmeans_niter = kmeans_niter
+        self.max_train_points = max_train_points
+        self.seed = seed
+        self.min_points = min_points
+
+        self.states: Tensor | None = None
+        self.rel_goals: Tensor | None = None
+        self.payload: TensorDictBase | None = None
+        self.centroids: Tensor | None = None
+        self.cluster_of_points: Tensor | None = None
+        self._search_index: faiss.Index | None = None
+        self._centroid_index: faiss.Index | None = None
+        self._quantizer: faiss.Index | None = None
+        self._index_type: str | None = None
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def num_points(self) -> int:
+        """Number of points given to the last :meth:`build` (0 before any build)."""
+        return 0 if self.states is None else self.states.shape[0]
+
+    @property
+    def num_clusters(self) -> int:
+        """Effective number of K-means clusters (0 when the index is empty)."""
+        return 0 if self.centroids is None else self.centroids.shape[0]
+
+    @property
+    def is_empty(self) -> bool:
+        """Whether queries find no neighbours (not built, or fewer than ``min_points``)."""
+        return self._search_index is None
+
+    @property
+    def index_type(self) -> str | None:
+        """``"flat"``, ``"ivf"`` or ``None`` (empty)."""
+        return self._index_type
+
+    @property
+    def state_dim(self) -> int | None:
+        return None if self.states is None else self.states.shape[-1]
+
+    @property
+    def goal_dim(self) -> int | None:
+        return None if self.rel_goals is None else self.rel_goals.shape[-1]
+
+    # ------------------------------------------------------------------ helpers
+    def _embed(self, states: Tensor, rel_goals: Tensor) -> Tensor:
+        return torch.cat([self.state_weight * states, rel_goals], dim=-1)
+
+    def _check_inputs(self, states: Tensor, rel_goals: Tensor, *, building: bool) -> None:
+        if not isinstance(states, Tensor) or not isinstance(rel_goals, Tensor):
+            raise TypeError(
+                f"states and rel_goals must be tensors, got {type(states).__name__} and "
+                f"{type(rel_goals).__name__}."
+            )
+        if states.dim() != 2 or rel_goals.dim() != 2:
+            raise ValueError(
+                f"states must be [B, Ds] and rel_goals [B, Dg], got {tuple(states.shape)} "
+                f"and {tuple(rel_goals.shape)}."
+            )
+        if states.shape[0] != rel_goals.shape[0]:
+            raise ValueError(
+                f"states and rel_goals must have the same number of rows, got "
+                f"{states.shape[0]} and {rel_goals.shape[0]}."
+            )
+        if not building and self.states is not None:
+            if states.shape[-1] != self.state_dim or rel_goals.shape[-1] != self.goal_dim:
+                raise ValueError(
+                    f"the index was built with Ds={self.state_dim}, Dg={self.goal_dim}; "
+                    f"got states {tuple(states.shape)} and rel_goals {tuple(rel_goals.shape)}."
+                )
+
+    def _subsample(self, m: int, generator: torch.Generator) -> Tensor | None:
+        if m <= self.max_train_points:
+            return None
+        return torch.randperm(m, generator=generator)[: self.max_train_points]
+
+    # ------------------------------------------------------------------ build
+    def build(
+        self,
+        states: Tensor,
+        rel_goals: Tensor,
+        payload: TensorDictBase | None = None,
+    ) -> None:
+        """(Re)build the clusters and the search index from scratch.
+
+        Args:
+            states: ``[M, Ds]`` normalised states.
+            rel_goals: ``[M, Dg]`` normalised relative goals.
+            payload: optional TensorDict with ``batch_size [M]`` (e.g. ``observation``,
+                ``desired_goal``, ``action``) gathered at the neighbours by
+                :meth:`query`. Its keys must not be one of ``"index"``, ``"distance"``,
+                ``"mask"``, ``"state"``, ``"rel_goal"``.
+
+        ``M = 0`` (or ``M < min_points``) leaves an empty index. ``K`` is clamped to ``M``.
+        """
+        self._check_inputs(states, rel_goals, building=True)
+        m = states.shape[0]
+        if payload is not None:
+            if not isinstance(payload, TensorDictBase):
+                raise TypeError(f"payload must be a TensorDictBase or None, got {type(payload).__name__}.")
+            if tuple(payload.batch_size) != (m,):
+                raise ValueError(
+                    f"payload must have batch_size [M]=[{m}], got {tuple(payload.batch_size)}."
+                )
+            clash = [k for k in _RESERVED_KEYS if k in payload.keys()]
+            if clash:
+                raise ValueError(f"payload keys {clash} clash with the keys reserved by query() {_RESERVED_KEYS}.")
+        self.states = states.detach().to("cpu", torch.float32).contiguous()
+        self.rel_goals = rel_goals.detach().to("cpu", torch.float32).contiguous()
+        self.payload = payload
+        self._search_index = None
+        self._centroid_index = None
+        self._quantizer = None
+        self._index_type = None
+        self.centroids = None
+        if m < self.min_points or m == 0:
+            self.cluster_of_points = torch.full((m,), -1, dtype=torch.long)
+            logger.debug("NeighbourIndex: %d points < min_points=%d, index is empty.", m, self.min_points)
+            return
+
+        emb = self._embed(self.states, self.rel_goals)
+        emb_np = _as_numpy_f32(emb)
+        dim = emb_np.shape[1]
+        gen = torch.Generator().manual_seed(self.seed)
+
+        # --- K-means (Section 3.2): centroids and the cluster of each point.
+        k = min(self.requested_num_clusters, m)
+        sub = self._subsample(m, gen)
+        train_np = emb_np if sub is None else np.ascontiguousarray(emb_np[sub.numpy()])
+        kmeans = faiss.Kmeans(
+            dim,
+            k,
+            niter=self.kmeans_niter,
+            seed=self.seed,
+            verbose=False,
+            min_points_per_centroid=1,
+        )
+        kmeans.train(train_np)
+        centroids = np.ascontiguousarray(kmeans.centroids.astype(np.float32))
+        self._centroid_index = faiss.IndexFlatL2(dim)
+        self._centroid_index.add(centroids)
+        _, assign = self._centroid_index.search(emb_np, 1)
+        self.centroids = torch.from_numpy(centroids.copy())
+        self.cluster_of_points = torch.from_numpy(assign[:, 0].astype(np.int64))
+
+        # --- search index: exact flat up to flat_max_size, IVF above.
+        if m <= self.flat_max_size:
+            index = faiss.IndexFlatL2(dim)
+            self._index_type = "flat"
+        else:
+            sub = self._subsample(m, gen)
+            ivf_train = emb_np if sub is None else np.ascontiguousarray(emb_np[sub.numpy()])
+            nlist = self.ivf_nlist if self.ivf_nlist is not None else int(round(4 * math.sqrt(m)))
+            nlist = max(1, min(nlist, ivf_train.shape[0] // 39))
+            quantizer = faiss.IndexFlatL2(dim)
+            index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_L2)
+            index.cp.seed = self.seed
+            index.train(ivf_train)
+            index.nprobe = min(self.ivf_nprobe, nlist)
+            # keep the quantizer alive as long as the IVF index
+            self._quantizer = quantizer
+            self._index_type = "ivf"
+        index.add(emb_np)
+        self._search_index = index
+        logger.debug(
+            "NeighbourIndex built: %d points, %d clusters, %s search index.", m, k, self._index_type
+        )
+
+    # ------------------------------------------------------------------ assign
+    def assign(self, states: Tensor, rel_goals: Tensor) -> Tensor:
+        """Nearest K-means cluster of each query ("classifying a state to the nearest cluster").
+
+        Args:
+            states: ``[B, Ds]``; rel_goals: ``[B, Dg]``.
+
+        Returns:
+            ``LongTensor[B]`` cluster ids in ``[0, num_clusters)``, on the device of
+            ``states``; all ``-1`` when the index is empty.
+        """
+        self._check_inputs(states, rel_goals, building=False)
+        b = states.shape[0]
+        if self._centroid_index is None or b == 0:
+            return torch.full((b,), -1, dtype=torch.long, device=states.device)
+        emb = self._embed(states.detach().to("cpu", torch.float32), rel_goals.detach().to("cpu", torch.float32))
+        _, idx = self._centroid_index.search(_as_numpy_f32(emb), 1)
+        return torch.from_numpy(idx[:, 0].astype(np.int64)).to(states.device)
+
+    # ------------------------------------------------------------------ query
+    def query(
+        self,
+        states: Tensor,
+        rel_goals: Tensor,
+        *,
+        exclude: Tensor | None = None,
+        return_cluster: bool = False,
+    ) -> TensorDict | tuple[TensorDict, Tensor]:
+        """Up to ``n`` neighbours of each query with Eq. 3 distance ``< radius``.
+
+        Args:
+            states: ``[B, Ds]`` normalised query states.
+            rel_goals: ``[B, Dg]`` normalised query relative goals.
+            exclude: optional ``LongTensor[B]``; the stored point with that index is
+                never returned for that query (e.g. the query's own row). ``-1``
+                excludes nothing.
+            return_cluster: also return the nearest cluster of each query.
+
+        Returns:
+            A TensorDict with ``batch_size [B, n]``, sorted by increasing distance:
+
+            - ``"index"``: int64 row in the built set, ``-1`` where invalid;
+            - ``"distance"``: Eq. 3 distance, ``+inf`` where invalid;
+            - ``"mask"``: bool, ``True`` for valid neighbours;
+            - ``"state"`` ``[B, n, Ds]``, ``"rel_goal"`` ``[B, n, Dg]``: the neighbours'
+              stored (normalised) inputs, zeros where invalid;
+            - every payload key gathered at ``"index"``, zeros where invalid.
+
+            With ``return_cluster=True``, ``(td, cluster)`` with ``cluster``
+            ``LongTensor[B]`` as given by :meth:`assign`.
+
+            Everything is on the device of ``states``.
+        """
+        self._check_inputs(states, rel_goals, building=False)
+        device = states.device
+        b, k_n = states.shape[0], self.num_neighbours
+        q_states = states.detach().to("cpu", torch.float32)
+        q_goals = rel_goals.detach().to("cpu", torch.float32)
+        if self.is_empty or b == 0:
+            idx = torch.full((b, k_n), -1, dtype=torch.long)
+            dist = torch.full((b, k_n), math.inf)
+        else:
+            m = self.num_points
+            n_cand = min(m, self.candidate_factor * k_n)
+            _, cand = self._search_index.search(_as_numpy_f32(self._embed(q_states, q_goals)), n_cand)
+            cand = torch.from_numpy(cand.astype(np.int64))
+            dist = self._rerank_distances(q_states, q_goals, cand, exclude)
+            idx, dist = self._select(cand, dist)
+        td = self._make_output(idx, dist, q_states.shape[-1], q_goals.shape[-1], device)
+        if return_cluster:
+            return td, self.assign(states, rel_goals)
+        return td
+
+    def exact_query(
+        self,
+        states: Tensor,
+        rel_goals: Tensor,
+        *,
+        exclude: Tensor | None = None,
+        chunk_size: int = 16_384,
+    ) -> TensorDict:
+        """Brute-force Eq. 3 neighbours over all stored points (for tests and benchmarks).
+
+        Same arguments and output as :meth:`query` (without ``return_cluster``);
+        the distance is computed in torch, over chunks of ``chunk_size`` stored points.
+
+        Example:
+            >>> import torch
+            >>> index = NeighbourIndex(num_neighbours=2, radius=10.0)
+            >>> index.build(torch.arange(4.0)[:, None], torch.zeros(4, 1))
+            >>> index.exact_query(torch.tensor([[2.2]]), torch.zeros(1, 1))["index"].tolist()
+            [[2, 3]]
+        """
+        self._check_inputs(states, rel_goals, building=False)
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+        device = states.device
+        b, k_n = states.shape[0], self.num_neighbours
+        q_states = states.detach().to("cpu", torch.float32)
+        q_goals = rel_goals.detach().to("cpu", torch.float32)
+        best_idx = torch.full((b, k_n), -1, dtype=torch.long)
+        best_dist = torch.full((b, k_n), math.inf)
+        if not self.is_empty and b > 0:
+            for start in range(0, self.num_points, chunk_size):
+                stop = min(start + chunk_size, self.num_points)
+                d = self.state_weight * torch.cdist(
+                    q_states, self.states[start:stop], compute_mode="donot_use_mm_for_euclid_dist"
+                ) + torch.cdist(q_goals, self.rel_goals[start:stop], compute_mode="donot_use_mm_for_euclid_dist")
+                ids = torch.arange(start, stop).expand(b, -1)
+                if exclude is not None:
+                    d = d.masked_fill(ids == exclude.to("cpu").view(-1, 1), math.inf)
+                d = d.masked_fill(~(d < self.radius), math.inf)
+                all_d = torch.cat([best_dist, d], dim=1)
+                all_i = torch.cat([best_idx, ids], dim=1)
+                best_dist, pos = all_d.topk(k_n, dim=1, largest=False, sorted=True)
+                best_idx = all_i.gather(1, pos)
+            best_idx = best_idx.masked_fill(torch.isinf(best_dist), -1)
+        return self._make_output(best_idx, best_dist, q_states.shape[-1], q_goals.shape[-1], device)
+
+    def _rerank_distances(
+        self, q_states: Tensor, q_goals: Tensor, cand: Tensor, exclude: Tensor | None
+    ) -> Tensor:
+        valid = cand >= 0
+        safe = cand.clamp_min(0)
+        dist = augmented_distance(
+            q_states, q_goals, self.states[safe], self.rel_goals[safe], self.state_weight
+        )
+        invalid = ~valid | ~(dist < self.radius)
+        if exclude is not None:
+            if exclude.shape != (cand.shape[0],):
+                raise ValueError(f"exclude must be a LongTensor[B]=[{cand.shape[0]}], got {tuple(exclude.shape)}.")
+            invalid |= cand == exclude.to("cpu", torch.long).view(-1, 1)
+        return dist.masked_fill(invalid, math.inf)
+
+    def _select(self, cand: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
+        k_n = self.num_neighbours
+        n_keep = min(k_n, cand.shape[1])
+        dist, pos = dist.topk(n_keep, dim=1, largest=False, sorted=True)
+        idx = cand.gather(1, pos).masked_fill(torch.isinf(dist), -1)
+        if n_keep < k_n:
+            pad = k_n - n_keep
+            idx = torch.cat([idx, idx.new_full((idx.shape[0], pad), -1)], dim=1)
+            dist = torch.cat([dist, dist.new_full((dist.shape[0], pad), math.inf)], dim=1)
+        return idx, dist
+
+    def _make_output(self, idx: Tensor, dist: Tensor, ds: int, dg: int, device: torch.device) -> TensorDict:
+        b, k_n = idx.shape
+        mask = idx >= 0
+        safe = idx.clamp_min(0)
+        if self.num_points > 0:
+            keep = mask.unsqueeze(-1)
+            nb_state = torch.where(keep, self.states[safe], 0.0)
+            nb_goal = torch.where(keep, self.rel_goals[safe], 0.0)
+        else:
+            nb_state = torch.zeros(b, k_n, ds)
+            nb_goal = torch.zeros(b, k_n, dg)
+        td = TensorDict(
+            {"index": idx, "distance": dist, "mask": mask, "state": nb_state, "rel_goal": nb_goal},
+            batch_size=[b, k_n],
+        ).to(device)
+        if self.payload is not None:
+            td.update(self._gather_payload(safe, mask, device))
+        return td
+
+    def _gather_payload(self, safe: Tensor, mask: Tensor, device: torch.device) -> TensorDictBase:
+        payload = self.payload
+        b, k_n = safe.shape
+        if payload.batch_size[0] == 0:
+            # nothing to gather from: zeros of the right shape and dtype
+            return payload.apply(
+                lambda x: torch.zeros((b, k_n, *x.shape[1:]), dtype=x.dtype, device=device),
+                batch_size=[b, k_n],
+            )
+        if payload.device is not None and payload.device.type != "cpu":
+            safe = safe.to(payload.device)
+        gathered = payload[safe]
+
+        def _zero_invalid(x: Tensor) -> Tensor:
+            keep = mask.to(x.device).view(b, k_n, *([1] * (x.dim() - 2)))
+            return torch.where(keep, x, torch.zeros((), dtype=x.dtype, device=x.device))
+
+        return gathered.apply(_zero_invalid).to(device)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(num_points={self.num_points}, num_clusters={self.num_clusters}, "
+            f"index_type={self.index_type}, state_weight={self.state_weight}, "
+            f"num_neighbours={self.num_neighbours}, radius={self.radius})"
+        )

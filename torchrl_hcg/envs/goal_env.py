@@ -1,0 +1,270 @@
+"""Goal-conditioned environments with one TorchRL key layout.
+
+:func:`make_goal_env` builds the gymnasium-robotics Fetch and Shadow-hand tasks (through
+:class:`torchrl.envs.GymEnv`) and the small :class:`~torchrl_hcg.envs.PointMassGoalEnv` with the
+same spec. ``env.rollout(T)`` returns::
+
+    observation, achieved_goal, desired_goal        float32
+    action                                          float32
+    step_count                                      int64  [1]
+    is_success, done, terminated, truncated         bool   [1]
+    next: observation, achieved_goal, desired_goal, reward (float32 [1], -1 / 0),
+          done, terminated, truncated, is_success, step_count
+
+Episodes end only by truncation at the horizon ``T`` (``terminated`` is always ``False``).
+
+Ids registered in gymnasium but absent from :data:`GOAL_TASKS` are accepted when they are goal
+envs (dict observation with ``observation``, ``achieved_goal``, ``desired_goal``), have a
+sparse reward and their family can be inferred from the id prefix (``Fetch`` -> ``"fetch"``,
+``HandReach`` -> ``"hand_reach"``, ``HandManipulate`` -> ``"hand"``); other ids are rejected
+with a ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Categorical, Composite
+from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, StepCounter, TransformedEnv
+from torchrl.envs.libs.gym import default_info_dict_reader
+
+from torchrl_hcg.envs.point_mass import PointMassGoalEnv
+
+__all__ = ["GOAL_TASKS", "GOAL_KEYS", "horizon", "make_goal_env", "task_family"]
+
+logger = logging.getLogger(__name__)
+
+POINT_MASS_ID = "PointMassGoal-v0"
+
+#: the observation keys every goal env must expose
+GOAL_KEYS: tuple[str, str, str] = ("observation", "achieved_goal", "desired_goal")
+
+
+def _hand_manipulate_ids() -> list[str]:
+    touch = ("", "_BooleanTouchSensors", "_ContinuousTouchSensors")
+    block_variants = ("RotateZ", "RotateParallel", "RotateXYZ", "")
+    ids = [f"HandManipulateBlock{v}{t}-v1" for v in block_variants for t in touch]
+    ids.append("HandManipulateBlockFull-v1")
+    for obj in ("Egg", "Pen"):
+        ids += [f"HandManipulate{obj}{v}{t}-v1" for v in ("Rotate", "") for t in touch]
+        ids.append(f"HandManipulate{obj}Full-v1")
+    return ids
+
+
+#: known goal tasks (sparse-reward ids of gymnasium-robotics 1.4.2 and the point mass) -> family
+GOAL_TASKS: dict[str, str] = {
+    "FetchReach-v4": "fetch",
+    "FetchPush-v4": "fetch",
+    "FetchSlide-v4": "fetch",
+    "FetchPickAndPlace-v4": "fetch",
+    **{env_id: "hand" for env_id in _hand_manipulate_ids()},
+    "HandReach-v3": "hand_reach",
+    POINT_MASS_ID: "point_mass",
+}
+
+_PREFIX_FAMILIES: tuple[tuple[str, str], ...] = (
+    ("Fetch", "fetch"),
+    ("HandReach", "hand_reach"),
+    ("HandManipulate", "hand"),
+)
+
+_REGISTERED = False
+
+
+def _ensure_registered() -> None:
+    """Register the gymnasium-robotics envs in this process (needed once per process)."""
+    global _REGISTERED
+    if _REGISTERED:
+        return
+    import gymnasium
+    import gymnasium_robotics
+
+    gymnasium.register_envs(gymnasium_robotics)
+    _REGISTERED = True
+
+
+def _known_tasks_msg() -> str:
+    return ", ".join(GOAL_TASKS)
+
+
+def _gym_spec(env_id: str):
+    import gymnasium
+
+    _ensure_registered()
+    if env_id not in gymnasium.registry:
+        raise ValueError(
+            f"Unknown env id {env_id!r}: it is not registered in gymnasium. "
+            f"Known goal tasks: {_known_tasks_msg()}."
+        )
+    return gymnasium.spec(env_id)
+
+
+def _registered_kwargs(env_id: str) -> tuple[str, dict[str, Any]]:
+    """Entry point (as a string) and a copy of the registered kwargs of a gymnasium id."""
+    spec = _gym_spec(env_id)
+    entry_point = spec.entry_point
+    if not isinstance(entry_point, str):
+        entry_point = f"{entry_point.__module__}:{entry_point.__qualname__}"
+    return entry_point, dict(spec.kwargs or {})
+
+
+def task_family(env_id: str) -> str:
+    """Family of a goal task: ``"fetch"``, ``"hand"``, ``"hand_reach"`` or ``"point_mass"``.
+
+    Ids of :data:`GOAL_TASKS` are looked up; other gymnasium ids are inferred from their
+    prefix (``Fetch``, ``HandReach``, ``HandManipulate``).
+
+    Raises:
+        ValueError: if the id is unknown to gymnasium or no family can be inferred.
+
+    Examples:
+        >>> task_family("FetchPush-v4")
+        'fetch'
+        >>> task_family("PointMassGoal-v0")
+        'point_mass'
+    """
+    if env_id in GOAL_TASKS:
+        return GOAL_TASKS[env_id]
+    _gym_spec(env_id)  # raises for an id gymnasium does not know
+    for prefix, family in _PREFIX_FAMILIES:
+        if env_id.startswith(prefix):
+            return family
+    raise ValueError(
+        f"{env_id!r} is registered in gymnasium but is not a known goal task and its family "
+        f"cannot be inferred from a prefix {[p for p, _ in _PREFIX_FAMILIES]}. "
+        f"Known goal tasks: {_known_tasks_msg()}."
+    )
+
+
+def horizon(env_id: str) -> int:
+    """Episode length ``T`` of a goal task (``max_episode_steps`` of the gymnasium registry).
+
+    Examples:
+        >>> horizon("FetchReach-v4")
+        50
+        >>> horizon("HandManipulateEgg-v1")
+        100
+        >>> horizon("PointMassGoal-v0")
+        25
+    """
+    if env_id == POINT_MASS_ID:
+        return PointMassGoalEnv.DEFAULT_HORIZON
+    spec = _gym_spec(env_id)
+    if spec.max_episode_steps is None:
+        raise ValueError(
+            f"{env_id!r} has no max_episode_steps in the gymnasium registry; pass "
+            f"max_episode_steps explicitly."
+        )
+    return int(spec.max_episode_steps)
+
+
+class _IsSuccessReader(default_info_dict_reader):
+    """Reads ``info["is_success"]`` (a float 0/1 in gymnasium-robotics) as a bool ``[1]`` entry."""
+
+    def __init__(self) -> None:
+        super().__init__(
+            ["is_success"],
+            spec=Composite(is_success=Categorical(2, shape=(1,), dtype=torch.bool), shape=[]),
+        )
+
+    def __call__(self, info_dict: dict[str, Any], tensordict: TensorDictBase) -> TensorDictBase:
+        shape = (*tensordict.batch_size, 1)
+        if "is_success" in info_dict:
+            val = torch.as_tensor(info_dict["is_success"], device=tensordict.device)
+            tensordict.set("is_success", (val != 0).reshape(shape))
+        else:  # e.g. at reset
+            tensordict.set(
+                "is_success", torch.zeros(shape, dtype=torch.bool, device=tensordict.device)
+            )
+        return tensordict
+
+
+def make_goal_env(
+    env_id: str,
+    *,
+    seed: int | None = None,
+    device: torch.device | str = "cpu",
+    from_pixels: bool = False,
+    max_episode_steps: int | None = None,
+    **kwargs: Any,
+) -> EnvBase:
+    """Build a goal-conditioned env with the library's key layout (see the module doc).
+
+    Robotics ids are made with :class:`torchrl.envs.GymEnv` (after
+    ``gymnasium.register_envs(gymnasium_robotics)``), ``info["is_success"]`` is read into a
+    bool ``is_success`` entry, float64 entries are cast to float32 (:class:`DoubleToFloat`)
+    and a :class:`StepCounter` adds ``step_count`` (and truncates at the horizon).
+    ``"PointMassGoal-v0"`` returns a :class:`~torchrl_hcg.envs.PointMassGoalEnv`.
+
+    Args:
+        env_id (str): a goal task id, see :data:`GOAL_TASKS`.
+        seed (int, optional): env seed.
+        device (torch.device or str, optional): device of the env outputs. Defaults to cpu.
+        from_pixels (bool, optional): also return ``pixels`` (robotics envs only).
+        max_episode_steps (int, optional): horizon; defaults to the registered one.
+        **kwargs: passed to ``gym.make`` (robotics) or to :class:`PointMassGoalEnv`
+            (e.g. ``batch_size``, ``tolerance``).
+
+    Raises:
+        ValueError: for an id unknown to gymnasium (the message lists the known goal tasks),
+            an env whose observation is not a goal dict (the message names the keys expected
+            and found), a goal env whose family cannot be inferred, or a dense reward.
+
+    Examples:
+        >>> env = make_goal_env("PointMassGoal-v0", seed=0)
+        >>> td = env.rollout(3)
+        >>> td["next", "reward"].shape, td["next", "is_success"].dtype
+        (torch.Size([3, 1]), torch.bool)
+    """
+    if env_id == POINT_MASS_ID:
+        if from_pixels:
+            raise ValueError(f"{POINT_MASS_ID} has no pixel rendering (from_pixels=True).")
+        return PointMassGoalEnv(
+            horizon=max_episode_steps or PointMassGoalEnv.DEFAULT_HORIZON,
+            device=device,
+            seed=seed,
+            **kwargs,
+        )
+
+    _gym_spec(env_id)  # unknown id -> ValueError listing the known tasks
+    family = GOAL_TASKS.get(env_id)
+    T = int(max_episode_steps) if max_episode_steps is not None else horizon(env_id)
+
+    gym_kwargs = dict(kwargs)
+    gym_kwargs["max_episode_steps"] = T
+    if from_pixels:
+        gym_kwargs.update(from_pixels=True, pixels_only=False)
+    base = GymEnv(env_id, device=device, **gym_kwargs)
+
+    found = list(base.observation_spec.keys())
+    if not all(key in found for key in GOAL_KEYS):
+        base.close()
+        raise ValueError(
+            f"{env_id!r} is not a goal env: expected observation keys {list(GOAL_KEYS)}, "
+            f"found {found}."
+        )
+    if family is None:
+        try:
+            family = task_family(env_id)
+        except ValueError:
+            base.close()
+            raise
+        logger.info("%s is not in GOAL_TASKS; inferred family %r from its prefix.", env_id, family)
+    _, reg_kwargs = _registered_kwargs(env_id)
+    reward_type = {**reg_kwargs, **kwargs}.get("reward_type", "sparse")
+    if reward_type != "sparse":
+        base.close()
+        raise ValueError(
+            f"{env_id!r} has reward_type={reward_type!r}; only sparse (-1/0) goal tasks are "
+            f"supported. Known goal tasks: {_known_tasks_msg()}."
+        )
+
+    base.set_info_dict_reader(_IsSuccessReader())
+    env = TransformedEnv(base, Compose(DoubleToFloat(), StepCounter(max_steps=T)))
+    if seed is not None:
+        env.set_seed(seed)
+    logger.debug("made goal env %s (family %s, horizon %d)", env_id, family, T)
+    return env

@@ -1,0 +1,62 @@
+"""The exploration of baselines HER: Gaussian action noise plus uniformly random actions."""
+from __future__ import annotations
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+
+class GaussianEpsilonExploration(TensorDictModuleBase):
+    """``a ← clip(a + noise_eps·max_action·N(0, I))``, then with probability ``random_eps``
+    ``a ← U(-max_action, max_action)`` (baselines' ``_random_action`` mixing).
+
+    Active only under ``ExplorationType.RANDOM`` (the collector's default); under
+    ``set_exploration_type(ExplorationType.DETERMINISTIC)`` it passes actions through.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> expl = GaussianEpsilonExploration(noise_eps=0.2, random_eps=0.3)
+        >>> td = TensorDict({"action": torch.zeros(4, 2)}, [4])
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     bool((expl(td.clone())["action"] == 0).all())
+        True
+    """
+
+    def __init__(
+        self,
+        noise_eps: float = 0.2,
+        random_eps: float = 0.3,
+        max_action: float = 1.0,
+        *,
+        action_key: NestedKey = "action",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if noise_eps < 0:
+            raise ValueError(f"noise_eps must be >= 0, got {noise_eps}.")
+        if not 0.0 <= random_eps <= 1.0:
+            raise ValueError(f"random_eps must be in [0, 1], got {random_eps}.")
+        self.noise_eps = noise_eps
+        self.random_eps = random_eps
+        self.max_action = max_action
+        self.action_key = action_key
+        self.in_keys = [action_key]
+        self.out_keys = [action_key]
+        self.generator = generator
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if exploration_type() not in (ExplorationType.RANDOM, None):
+            return tensordict
+        action = tensordict.get(self.action_key)
+        g = self.generator
+        noise = torch.randn(action.shape, generator=g, dtype=action.dtype, device=action.device)
+        action = (action + self.noise_eps * self.max_action * noise).clamp(-self.max_action, self.max_action)
+        lead = action.shape[:-1]
+        use_random = torch.rand(lead, generator=g, device=action.device) < self.random_eps
+        random_action = (torch.rand(action.shape, generator=g, dtype=action.dtype, device=action.device) * 2 - 1) * self.max_action
+        action = torch.where(use_random.unsqueeze(-1), random_action, action)
+        tensordict.set(self.action_key, action)
+        return tensordict

@@ -1,0 +1,3 @@
+from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
+
+__all__ = ["GoalDDPGLoss"]

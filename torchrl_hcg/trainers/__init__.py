@@ -1,0 +1,13 @@
+from torchrl_hcg.trainers.builder import REPLAY_KINDS, build_trainer, register_replay_kind, validate_config
+from torchrl_hcg.trainers.ddpg import Counters, GoalDDPGTrainer, LoopConfig, split_episodes
+
+__all__ = [
+    "Counters",
+    "GoalDDPGTrainer",
+    "LoopConfig",
+    "REPLAY_KINDS",
+    "build_trainer",
+    "register_replay_kind",
+    "split_episodes",
+    "validate_config",
+]

@@ -1,0 +1,344 @@
+"""The training loop of baselines HER: epochs × cycles × (collect episodes, then gradient steps)."""
+from __future__ import annotations
+
+import logging
+import random
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SoftUpdate
+
+from torchrl_hcg.data.her import HERSampler
+from torchrl_hcg.modules.models import GoalNormalizer
+from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class LoopConfig:
+    """Loop sizes; defaults are baselines HER with one worker (an epoch = 100 episodes)."""
+
+    epochs: int = 50
+    cycles_per_epoch: int = 50
+    episodes_per_cycle: int = 2
+    updates_per_cycle: int = 40
+    batch_size: int = 256
+    test_episodes: int = 10
+    norm_samples_per_episode: int | None = None  # None: T per episode, as baselines
+    checkpoint_every: int = 1  # epochs; 0 disables
+
+    def validate(self) -> None:
+        for name in ("epochs", "cycles_per_epoch", "episodes_per_cycle", "batch_size", "test_episodes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0:
+                raise ValueError(f"trainer.{name} must be a positive int, got {value!r}.")
+        if self.updates_per_cycle < 0:
+            raise ValueError(f"trainer.updates_per_cycle must be >= 0, got {self.updates_per_cycle}.")
+
+
+@dataclass
+class Counters:
+    """Global counts, logged with every metric and restored on resume."""
+
+    epoch: int = 0
+    cycle: int = 0
+    env_steps: int = 0
+    episodes: int = 0
+    grad_steps: int = 0
+    wall_time: float = 0.0
+    history: list = field(default_factory=list)
+
+
+def split_episodes(batch: TensorDictBase, horizon: int) -> TensorDictBase:
+    """Reshapes a collector batch into whole episodes ``[n, T]`` and checks the alignment.
+
+    Raises if the batch does not consist of whole episodes that start at step 0 (the
+    episode buffer stores rows of exactly ``T`` steps).
+    """
+    flat = batch.reshape(-1)
+    if flat.numel() % horizon:
+        raise RuntimeError(f"A collector batch of {flat.numel()} steps is not a whole number of episodes of T={horizon}.")
+    eps = flat.reshape(flat.numel() // horizon, horizon)
+    ids = eps.get(("collector", "traj_ids"), None)
+    if ids is not None and not bool((ids == ids[:, :1]).all()):
+        raise RuntimeError(
+            "The collector batch is not aligned to episodes (a trajectory id changes inside a row of "
+            f"T={horizon} steps). Episodes must end only by truncation at T."
+        )
+    steps = eps.get("step_count", None)
+    if steps is not None and not bool((steps[:, 0] == 0).all()):
+        raise RuntimeError("The collector batch is not aligned to episodes: a row does not start at step 0.")
+    return eps.exclude("collector")
+
+
+class GoalDDPGTrainer:
+    """DDPG + HER training loop of baselines, written over TorchRL parts.
+
+    Every cycle collects ``episodes_per_cycle`` whole episodes with the (exploring)
+    collector, stores them in the episode buffer, updates the normaliser from relabelled
+    samples of the new episodes, then runs ``updates_per_cycle`` gradient steps on
+    batches sampled from the buffer and moves the target networks once (polyak). After
+    each epoch it evaluates the deterministic policy on ``eval_env`` (success read at the
+    last step), logs, and writes a checkpoint from which :meth:`load_checkpoint` resumes
+    with the same counters, buffer contents, sampler state and RNG states.
+
+    Args:
+        collector: an iterable TorchRL collector yielding ``episodes_per_cycle·T`` steps.
+        replay_buffer: the episode buffer (:func:`~torchrl_hcg.data.make_episode_buffer`).
+        loss: :class:`~torchrl_hcg.objectives.GoalDDPGLoss` (or a subclass).
+        normalizer: the normaliser shared by actor and critic.
+        eval_env: a separate env for deterministic evaluation.
+        policy: the deterministic actor used for evaluation.
+        horizon: the episode length ``T``.
+
+    Keyword Args:
+        config: :class:`LoopConfig`.
+        polyak: target update ``θ' ← polyak·θ' + (1 - polyak)·θ`` (baselines 0.95).
+        actor_lr, critic_lr: Adam learning rates (baselines 1e-3).
+        run_logger: a :class:`~torchrl_hcg.utils.RunLogger` (optional).
+        run_dir: where checkpoints and the plot go.
+        on_cycle, on_epoch: callbacks (progress bars live in recipes).
+        hooks: objects with optional ``after_extend(trainer, episodes)``,
+            ``before_update(trainer)``, ``after_cycle(trainer)``, ``metrics() -> dict``,
+            ``state_dict``/``load_state_dict`` (e.g. the HCG index and curriculum).
+    """
+
+    def __init__(
+        self,
+        *,
+        collector: Any,
+        replay_buffer: TensorDictReplayBuffer,
+        loss: GoalDDPGLoss,
+        normalizer: GoalNormalizer,
+        eval_env: EnvBase,
+        policy: Callable,
+        horizon: int,
+        config: LoopConfig | None = None,
+        polyak: float = 0.95,
+        actor_lr: float = 1e-3,
+        critic_lr: float = 1e-3,
+        run_logger: Any = None,
+        run_dir: str | Path | None = None,
+        on_cycle: Callable[["GoalDDPGTrainer"], None] | None = None,
+        on_epoch: Callable[["GoalDDPGTrainer", dict], None] | None = None,
+        hooks: list | None = None,
+    ) -> None:
+        self.config = config or LoopConfig()
+        self.config.validate()
+        if not 0.0 <= polyak < 1.0:
+            raise ValueError(f"polyak must be in [0, 1), got {polyak}.")
+        self.collector = collector
+        self.replay_buffer = replay_buffer
+        self.loss = loss
+        self.normalizer = normalizer
+        self.eval_env = eval_env
+        self.policy = policy
+        self.horizon = horizon
+        self.polyak = polyak
+        self.run_logger = run_logger
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.on_cycle = on_cycle
+        self.on_epoch = on_epoch
+        self.hooks = list(hooks or [])
+        self.counters = Counters()
+        self.target_updater = SoftUpdate(loss, eps=polyak)
+        self.actor_optim = torch.optim.Adam(self._trainable(loss.actor_network_params), lr=actor_lr)
+        self.critic_optim = torch.optim.Adam(self._trainable(loss.value_network_params), lr=critic_lr)
+        sampler = replay_buffer.sampler
+        self.norm_sampler = sampler if isinstance(sampler, HERSampler) else HERSampler("future")
+        self._iter: Iterator | None = None
+        self._last_losses: dict[str, float] = {}
+
+    @staticmethod
+    def _trainable(params: TensorDictBase) -> list[torch.Tensor]:
+        return [p for p in params.values(True, True) if p.requires_grad]
+
+    # ------------------------------------------------------------------ steps
+    def collect(self) -> TensorDictBase:
+        """Collects one cycle of episodes, stores them, updates the normaliser."""
+        if self._iter is None:
+            self._iter = iter(self.collector)
+        batch = next(self._iter)
+        episodes = split_episodes(batch, self.horizon)
+        self.replay_buffer.extend(episodes)
+        n = episodes.shape[0]
+        per_ep = self.config.norm_samples_per_episode or self.horizon
+        with torch.no_grad():
+            self.normalizer.update_from(self.norm_sampler.relabel_episodes(episodes, n * per_ep))
+        self.counters.env_steps += episodes.numel()
+        self.counters.episodes += n
+        for hook in self.hooks:
+            if hasattr(hook, "after_extend"):
+                hook.after_extend(self, episodes)
+        self._train_success = episodes.get(("next", "is_success"))[:, -1].float().mean().item()
+        return episodes
+
+    def update(self) -> dict[str, float]:
+        """``updates_per_cycle`` gradient steps, then one target-network update."""
+        for hook in self.hooks:
+            if hasattr(hook, "before_update"):
+                hook.before_update(self)
+        sums: dict[str, float] = {}
+        n = self.config.updates_per_cycle
+        for _ in range(n):
+            batch = self.replay_buffer.sample(self.config.batch_size)
+            out = self.loss(batch)
+            self.critic_optim.zero_grad(set_to_none=True)
+            self.actor_optim.zero_grad(set_to_none=True)
+            # the actor loss sees detached critic parameters and the critic targets carry no
+            # gradient, so one backward gives each network exactly its own gradient
+            (out["loss_value"] + out["loss_actor"]).backward()
+            self.critic_optim.step()
+            self.actor_optim.step()
+            self.counters.grad_steps += 1
+            for k, v in out.items():
+                if v.numel() == 1:
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+            mask = batch.get(self.norm_sampler.mask_key, None)
+            if mask is not None:
+                sums["relabel_fraction"] = sums.get("relabel_fraction", 0.0) + mask.float().mean().item()
+        if n:
+            self.target_updater.step()
+            self._last_losses = {k: v / n for k, v in sums.items()}
+        return self._last_losses
+
+    @torch.no_grad()
+    def evaluate(self) -> dict[str, float]:
+        """Deterministic episodes on ``eval_env``; success is read at the last step."""
+        successes, returns = [], []
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(self.config.test_episodes):
+                roll = self.eval_env.rollout(self.horizon, self.policy, break_when_any_done=True)
+                successes.append(roll.get(("next", "is_success"))[..., -1, :].float().mean().item())
+                returns.append(roll.get(("next", "reward")).sum(-2).mean().item())
+        return {"eval/success_rate": float(np.mean(successes)), "eval/return": float(np.mean(returns))}
+
+    # ------------------------------------------------------------------ loop
+    def train(self) -> list[dict]:
+        cfg = self.config
+        while self.counters.epoch < cfg.epochs:
+            t0 = time.perf_counter()
+            t_collect = t_update = 0.0
+            steps0, grads0 = self.counters.env_steps, self.counters.grad_steps
+            while self.counters.cycle < cfg.cycles_per_epoch:
+                tc = time.perf_counter()
+                self.collect()
+                tu = time.perf_counter()
+                self.update()
+                te = time.perf_counter()
+                for hook in self.hooks:
+                    if hasattr(hook, "after_cycle"):
+                        hook.after_cycle(self)
+                t_collect += tu - tc
+                t_update += te - tu
+                self.counters.cycle += 1
+                if self.on_cycle is not None:
+                    self.on_cycle(self)
+            metrics = self.evaluate()
+            self.counters.epoch += 1
+            self.counters.cycle = 0
+            elapsed = time.perf_counter() - t0
+            self.counters.wall_time += elapsed
+            metrics.update(
+                {
+                    "epoch": self.counters.epoch,
+                    "env_steps": self.counters.env_steps,
+                    "episodes": self.counters.episodes,
+                    "grad_steps": self.counters.grad_steps,
+                    "wall_time": self.counters.wall_time,
+                    "train/success_rate": getattr(self, "_train_success", float("nan")),
+                    "time/env_steps_per_s": (self.counters.env_steps - steps0) / max(t_collect, 1e-9),
+                    "time/updates_per_s": (self.counters.grad_steps - grads0) / max(t_update, 1e-9),
+                    "time/epoch_s": elapsed,
+                    **{f"train/{k}": v for k, v in self._last_losses.items()},
+                }
+            )
+            for hook in self.hooks:
+                if hasattr(hook, "metrics"):
+                    metrics.update(hook.metrics())
+            self.counters.history.append(metrics)
+            if self.run_logger is not None:
+                self.run_logger.log(metrics, step=self.counters.env_steps)
+            self._write_plot()
+            if self.run_dir is not None and cfg.checkpoint_every and self.counters.epoch % cfg.checkpoint_every == 0:
+                self.save_checkpoint(self.run_dir / "checkpoint")
+            if self.on_epoch is not None:
+                self.on_epoch(self, metrics)
+        return self.counters.history
+
+    def _write_plot(self) -> None:
+        if self.run_dir is None:
+            return
+        from torchrl_hcg.utils.plotting import plot_success
+
+        path = plot_success(self.counters.history, self.run_dir / "success_rate.png", title=str(self.run_dir.name))
+        if self.run_logger is not None and self.counters.epoch == self.config.epochs:
+            self.run_logger.log_image("success_rate_plot", path, step=self.counters.env_steps)
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "loss": self.loss.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "target_updater": self.target_updater.state_dict() if hasattr(self.target_updater, "state_dict") else {},
+            "counters": asdict(self.counters),
+            "last_losses": self._last_losses,
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+            },
+            "hooks": [hook.state_dict() if hasattr(hook, "state_dict") else None for hook in self.hooks],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.counters = Counters(**state["counters"])
+        self._last_losses = state.get("last_losses", {})
+        torch.set_rng_state(state["rng"]["torch"])
+        np.random.set_state(state["rng"]["numpy"])
+        random.setstate(state["rng"]["python"])
+        for hook, hs in zip(self.hooks, state.get("hooks", [])):
+            if hs is not None and hasattr(hook, "load_state_dict"):
+                hook.load_state_dict(hs)
+
+    def save_checkpoint(self, path: str | Path) -> Path:
+        """Writes the trainer state and the replay buffer under ``path`` atomically."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        torch.save(self.state_dict(), tmp / "trainer.pt")
+        self.replay_buffer.dumps(tmp / "replay_buffer")
+        old = path.with_name(path.name + ".old")
+        if path.exists():
+            path.rename(old)
+        tmp.rename(path)
+        if old.exists():
+            shutil.rmtree(old)
+        logger.info("checkpoint written to %s (epoch %d)", path, self.counters.epoch)
+        return path
+
+    def load_checkpoint(self, path: str | Path) -> None:
+        path = Path(path)
+        if (path / "checkpoint").is_dir():
+            path = path / "checkpoint"
+        if not (path / "trainer.pt").exists():
+            raise FileNotFoundError(f"No checkpoint at {path}: expected {path / 'trainer.pt'}.")
+        self.replay_buffer.loads(path / "replay_buffer")
+        self.load_state_dict(torch.load(path / "trainer.pt", weights_only=False))
+        logger.info("resumed from %s at epoch %d, %d env steps", path, self.counters.epoch, self.counters.env_steps)
