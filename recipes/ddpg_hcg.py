@@ -11,6 +11,7 @@ import logging
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
@@ -30,8 +31,11 @@ def main(cfg: DictConfig) -> dict:
         run_dir = run_dir.parent
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume:
+        # the saved config, with this command line's overrides on top (e.g. more epochs)
         saved = OmegaConf.load(run_dir / "config.yaml")
-        cfg = OmegaConf.merge(saved, {"resume": str(run_dir), "logger": {"run_dir": str(run_dir)}})
+        cli = OmegaConf.from_dotlist(list(HydraConfig.get().overrides.task))
+        cfg = OmegaConf.merge(saved, cli, {"resume": str(run_dir), "logger": {"run_dir": str(run_dir)}})
+        validate_config(cfg)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
     exp_name = f"{cfg.env.name}_{cfg.replay.kind}_seed{cfg.seed}_{run_dir.name}"
     run_logger = RunLogger(

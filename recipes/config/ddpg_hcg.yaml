@@ -8,6 +8,7 @@ resume: null          # path of a run folder (or its checkpoint/) to continue
 env:
   name: FetchReach-v4
   num_workers: 1      # env worker processes; > 1 uses MultiSyncCollector
+  kwargs: {}          # passed to make_goal_env (gym.make kwargs, or PointMassGoalEnv options)
 
 replay:
   kind: her           # her (the next issue adds hcg and makes it the default)

@@ -108,9 +108,11 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _env_factory(name: str, seed: int, device: str) -> Callable[[], EnvBase]:
+def _env_factory(name: str, seed: int, device: str, kwargs: Mapping | None = None) -> Callable[[], EnvBase]:
+    kwargs = dict(kwargs or {})
+
     def make() -> EnvBase:
-        return make_goal_env(name, seed=seed, device=device)
+        return make_goal_env(name, seed=seed, device=device, **kwargs)
 
     return make
 
@@ -156,8 +158,9 @@ def build_trainer(
     seed_everything(seed)
     device = _get(cfg, "device", "cpu")
     name = _get(cfg, "env.name")
-    T = env_horizon(name)
-    env_fn = _env_factory(name, seed, device)
+    env_kwargs = dict(_get(cfg, "env.kwargs", {}) or {})
+    T = int(env_kwargs.get("max_episode_steps") or env_horizon(name))
+    env_fn = _env_factory(name, seed, device, env_kwargs)
     probe = env_fn()
     spec = probe.observation_spec
     obs_dim = spec["observation"].shape[-1]
@@ -179,7 +182,7 @@ def build_trainer(
         norm_clip=_get(cfg, "model.norm_clip", 5.0),
         clip_obs=_get(cfg, "model.clip_obs", 200.0),
     )
-    reward_fn = make_reward_fn(name)
+    reward_fn = make_reward_fn(name, **env_kwargs)
     ctx = {
         "actor": actor,
         "critic": critic,
@@ -222,7 +225,7 @@ def build_trainer(
     )
     workers = int(_get(cfg, "env.num_workers", 1))
     collector = make_collector(env_fn, behaviour, loop.episodes_per_cycle * T, workers, seed)
-    eval_env = make_goal_env(name, seed=seed + 10_000, device=device)
+    eval_env = _env_factory(name, seed + 10_000, device, env_kwargs)()
     return GoalDDPGTrainer(
         collector=collector,
         replay_buffer=rb,

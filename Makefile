@@ -1,0 +1,29 @@
+# `make test` and `make demo` create .venv when it is missing and install the project into it.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: test demo install bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+# A few minutes of DDPG+HER on FetchReach-v4 (reaches ~1.0 success within its first epoch).
+demo: $(STAMP)
+	$(PY) recipes/ddpg_hcg.py env.name=FetchReach-v4 trainer.epochs=3 logger.run_dir=runs/demo/FetchReach-v4
+
+bench: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[bench]"
+	$(PY) benchmarks/throughput.py
+
+clean:
+	rm -rf runs outputs multirun wandb

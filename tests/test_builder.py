@@ -1,0 +1,42 @@
+"""tests for torchrl_hcg.trainers.builder: configuration errors name the field"""
+import pytest
+
+from torchrl_hcg.trainers import validate_config
+
+
+def _cfg(**over):
+    cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "her", "size": 1000},
+           "trainer": {"batch_size": 64, "epochs": 1}}
+    for dotted, value in over.items():
+        node = cfg
+        *path, last = dotted.split("__")
+        for p in path:
+            node = node.setdefault(p, {})
+        node[last] = value
+    return cfg
+
+
+@pytest.mark.parametrize(
+    "over, pattern",
+    [
+        ({"replay__kind": "prioritised"}, r"replay\.kind='prioritised' is unknown; expected one of"),
+        ({"replay__size": 0}, r"replay\.size must be a positive"),
+        ({"replay__size": -5}, r"replay\.size must be a positive"),
+        ({"trainer__epochs": 0}, r"trainer\.epochs must be a positive"),
+        ({"trainer__batch_size": 5000}, r"trainer\.batch_size=5000 is larger than replay\.size=1000"),
+        ({"trainer__updates_per_cycle": -1}, r"trainer\.updates_per_cycle must be >= 0"),
+        ({"optim__gamma": 1.5}, r"optim\.gamma must be in \(0, 1\)"),
+        ({"replay__size": 10}, r"replay\.size=10 must hold at least one episode"),
+        ({"model__goal_input": "relatve"}, r"model\.goal_input='relatve' is unknown"),
+        ({"env__num_workers": 2, "trainer__episodes_per_cycle": 3}, r"episodes_per_cycle=3 must be a multiple of env\.num_workers=2"),
+        ({"env__name": "Pendulum-v1"}, r"env\.name='Pendulum-v1'.*expected observation keys"),
+        ({"env__name": "NoSuchTask-v9"}, r"env\.name='NoSuchTask-v9'.*FetchPush-v4"),
+    ],
+)
+def test_bad_config_names_the_field(over, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        validate_config(_cfg(**over))
+
+
+def test_good_config_passes():
+    validate_config(_cfg())

@@ -1,0 +1,65 @@
+"""tests for torchrl_hcg.trainers.ddpg (the loop) and its checkpoints"""
+import pytest
+import torch
+
+from torchrl_hcg.trainers import build_trainer, split_episodes
+from helpers import coded_episodes
+
+# an easy point-mass variant: goal radius 0.1, steps of up to 0.2, 20 steps an episode
+EASY = {"tolerance": 0.1, "action_scale": 0.2, "max_episode_steps": 20}
+
+
+def _cfg(**trainer):
+    return {
+        "seed": 0,
+        "env": {"name": "PointMassGoal-v0", "kwargs": EASY},
+        "replay": {"size": 20_000},
+        "model": {"hidden": [64, 64]},
+        # the point mass pays one reward unit per step; the baselines action penalty
+        # (1.0 · mean a²) costs as much as a step and makes slow, failing policies optimal
+        "optim": {"action_l2": 0.0},
+        "trainer": {"epochs": 8, "cycles_per_epoch": 10, "updates_per_cycle": 40, "batch_size": 256,
+                    "test_episodes": 20, **trainer},
+    }
+
+
+def test_ddpg_her_learns_point_mass():
+    trainer = build_trainer(_cfg())
+    history = trainer.train()
+    c = trainer.counters
+    assert (c.epoch, c.env_steps, c.episodes, c.grad_steps) == (8, 8 * 10 * 2 * 20, 160, 8 * 10 * 40)
+    assert history[0]["eval/success_rate"] < 0.5  # it did not start solved
+    assert history[-1]["eval/success_rate"] >= 0.9
+    assert history[-1]["train/relabel_fraction"] == pytest.approx(0.8, abs=0.05)
+
+
+def test_split_episodes_checks_alignment():
+    eps = coded_episodes(range(3), 5)
+    eps["step_count"] = torch.arange(5).expand(3, 5).unsqueeze(-1)
+    assert split_episodes(eps.reshape(-1), 5).shape == torch.Size([3, 5])
+    with pytest.raises(RuntimeError, match="not a whole number of episodes"):
+        split_episodes(eps.reshape(-1)[:12], 5)
+    shifted = eps.reshape(-1)[2:12]
+    with pytest.raises(RuntimeError, match="not aligned"):
+        split_episodes(shifted, 5)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    trainer = build_trainer(_cfg(epochs=1, cycles_per_epoch=3, updates_per_cycle=5, test_episodes=2), run_dir=tmp_path)
+    trainer.train()
+    assert (tmp_path / "checkpoint" / "trainer.pt").exists()
+    assert (tmp_path / "success_rate.png").exists()
+    resumed = build_trainer(_cfg(epochs=2, cycles_per_epoch=3, updates_per_cycle=5, test_episodes=2), run_dir=tmp_path)
+    resumed.load_checkpoint(tmp_path)
+    assert resumed.counters.env_steps == trainer.counters.env_steps == 3 * 2 * 20
+    assert resumed.counters.grad_steps == trainer.counters.grad_steps
+    rb0, rb1 = trainer.replay_buffer, resumed.replay_buffer
+    assert len(rb0) == len(rb1)
+    assert (rb0.storage._storage == rb1.storage._storage).all()
+    assert torch.equal(trainer.normalizer.obs.mean, resumed.normalizer.obs.mean)
+    for k, v in trainer.loss.state_dict().items():
+        assert torch.equal(v, resumed.loss.state_dict()[k]), k
+    # the buffers' generators continue from the same state: identical next batches
+    assert torch.equal(rb0.sample(32)["index"], rb1.sample(32)["index"])
+    resumed.train()
+    assert resumed.counters.epoch == 2 and resumed.counters.env_steps == 2 * trainer.counters.env_steps
