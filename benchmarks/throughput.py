@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import logging
 import os
 import platform
 import statistics
@@ -34,6 +33,8 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")  # torchrl's storage-init INFO lines
 
 import numpy as np
 import torch
@@ -57,7 +58,7 @@ class Sizes:
 
 
 FULL = Sizes(repeats=3, a_steps=1000, b_updates=40, b_calls=2, b_prefill_episodes=20, c_steps=2000, c_warm_episodes=6)
-QUICK = Sizes(repeats=2, a_steps=300, b_updates=20, b_calls=1, b_prefill_episodes=6, c_steps=400, c_warm_episodes=4)
+QUICK = Sizes(repeats=2, a_steps=300, b_updates=40, b_calls=1, b_prefill_episodes=6, c_steps=400, c_warm_episodes=4)
 
 
 # ---------------------------------------------------------------------- machine / versions
@@ -309,6 +310,8 @@ class LoopBench:
         for _ in range(max(1, sizes.c_warm_episodes // self.trainer.config.episodes_per_cycle)):
             self._cycle()
         self.sb3 = self._make_sb3(env_id, sizes, threads)
+        # work done in the timed part only: (env steps, gradient steps) of ours and of SB3
+        self.work = {"ours": [0, 0], "sb3": [0, 0]}
 
     def _cycle(self) -> None:
         self.trainer.collect()
@@ -318,9 +321,11 @@ class LoopBench:
         tr = self.trainer
 
         def run() -> int:
-            s0 = tr.counters.env_steps
+            s0, g0 = tr.counters.env_steps, tr.counters.grad_steps
             for _ in range(self.cycles):
                 self._cycle()
+            self.work["ours"][0] += tr.counters.env_steps - s0
+            self.work["ours"][1] += tr.counters.grad_steps - g0
             return tr.counters.env_steps - s0
 
         return timed(run)
@@ -361,8 +366,10 @@ class LoopBench:
         model = self.sb3
 
         def run() -> int:
-            n0 = model.num_timesteps
+            n0, g0 = model.num_timesteps, model._n_updates
             model.learn(total_timesteps=self.steps, reset_num_timesteps=False)
+            self.work["sb3"][0] += model.num_timesteps - n0
+            self.work["sb3"][1] += model._n_updates - g0
             return model.num_timesteps - n0
 
         return timed(run)
@@ -385,7 +392,6 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
-    logging.getLogger("torchrl").setLevel(logging.WARNING)  # storage-init INFO lines
     sizes = copy.copy(QUICK if args.quick else FULL)
     if args.repeats:
         sizes.repeats = args.repeats
@@ -458,6 +464,13 @@ def main(argv: list[str] | None = None) -> int:
         }
     for name, xs in extras.items():
         print(f"info: {name}: {median(xs):.1f}")
+    if "train_loop" in benches:
+        # sanity check that both loops did the same work: 40 gradient steps per 100 env steps
+        ours_ratio = c.work["ours"][1] / c.work["ours"][0]
+        sb3_ratio = c.work["sb3"][1] / c.work["sb3"][0]
+        print(f"info: (c) gradient steps per env step in the timed part: ours {ours_ratio:.3f}, SB3 {sb3_ratio:.3f}; "
+              f"torch threads at the end {torch.get_num_threads()}")
+        summary["train_loop"]["grad_steps_per_env_step"] = {"ours": ours_ratio, "sb3": sb3_ratio}
     if "c" in args.only and not sb3_ok:
         print("(c) train loop env steps/s: SKIPPED (stable-baselines3 not installed)")
     elapsed = time.perf_counter() - t_start

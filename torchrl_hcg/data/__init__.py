@@ -3,3 +3,10 @@ from torchrl_hcg.data.her import HERSampler, read_storage
 from torchrl_hcg.data.relabel import HERRelabel
 
 __all__ = ["HERRelabel", "HERSampler", "make_episode_buffer", "read_storage"]
+from torchrl_hcg.data.curriculum import ClusterSkewedGMM
+from torchrl_hcg.data.neighbour_index import NeighbourIndex
+from torchrl_hcg.data.relative_goal import RelativeGoal
+from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
+from torchrl_hcg.data.hcg_sampler import HCGSampler
+
+__all__ += ["ClusterSkewedGMM", "HCGSampler", "NeighbourIndex", "RelativeGoal", "ReplayNeighbourIndex"]

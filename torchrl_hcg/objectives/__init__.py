@@ -1,3 +1,5 @@
+from torchrl_hcg.objectives.bounds import augmented_distance, hcg_next_value, likelihood, lipschitz_bound
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
+from torchrl_hcg.objectives.hcg import HCGDDPGLoss
 
-__all__ = ["GoalDDPGLoss"]
+__all__ = ["GoalDDPGLoss", "HCGDDPGLoss", "augmented_distance", "hcg_next_value", "likelihood", "lipschitz_bound"]

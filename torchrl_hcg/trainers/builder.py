@@ -11,11 +11,24 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import EnvBase
 
-from torchrl_hcg.data import HERRelabel, HERSampler, make_episode_buffer
+from torchrl.envs import Compose
+
+from torchrl_hcg.data import (
+    ClusterSkewedGMM,
+    HCGSampler,
+    HERRelabel,
+    HERSampler,
+    NeighbourIndex,
+    RelativeGoal,
+    ReplayNeighbourIndex,
+    make_episode_buffer,
+)
 from torchrl_hcg.envs import GOAL_TASKS, horizon as env_horizon, make_goal_env, make_reward_fn
 from torchrl_hcg.modules import GOAL_INPUTS, GaussianEpsilonExploration, make_goal_actor_critic
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
+from torchrl_hcg.objectives.hcg import HCGDDPGLoss
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer, LoopConfig
+from torchrl_hcg.trainers.hcg import HCGHook
 
 logger = logging.getLogger(__name__)
 
@@ -246,10 +259,10 @@ def build_trainer(
     )
 
 
-def _ddpg_loss(cfg: Any, ctx: dict, cls: type = GoalDDPGLoss, **kwargs) -> GoalDDPGLoss:
+def _ddpg_loss(cfg: Any, ctx: dict, cls: type = GoalDDPGLoss, index: Any = None, **kwargs) -> GoalDDPGLoss:
+    nets = (ctx["actor"], ctx["critic"]) if index is None else (ctx["actor"], ctx["critic"], index)
     return cls(
-        ctx["actor"],
-        ctx["critic"],
+        *nets,
         gamma=ctx["gamma"],
         action_l2=float(_get(cfg, "optim.action_l2", 1.0)),
         max_action=ctx["max_action"],
@@ -266,7 +279,70 @@ def _her(cfg: Any, ctx: dict) -> dict:
     )
     return {
         "sampler": sampler,
-        "transform": HERRelabel(ctx["reward_fn"], sampler=sampler),
+        "transform": Compose(HERRelabel(ctx["reward_fn"], sampler=sampler), RelativeGoal()),
         "loss": _ddpg_loss(cfg, ctx),
         "hooks": [],
+    }
+
+
+@register_replay_kind("hcg")
+def _hcg(cfg: Any, ctx: dict) -> dict:
+    """HCG: the neighbour index, the curriculum sampler and the lower-bound target, each
+    switchable (``hcg.curriculum``, ``hcg.lower_bound``, ``hcg.relative_goals``)."""
+    h = lambda key, default: _get(cfg, f"hcg.{key}", default)  # noqa: E731
+    seed = ctx["seed"]
+    nn_index = NeighbourIndex(
+        state_weight=float(h("state_weight", 1.0)),
+        num_clusters=int(h("num_clusters", 64)),
+        num_neighbours=int(h("num_neighbours", 8)),
+        radius=float(h("radius", 1.0)),
+        candidate_factor=int(h("candidate_factor", 8)),
+        flat_max_size=int(h("flat_max_size", 50_000)),
+        ivf_nlist=h("ivf_nlist", None),
+        ivf_nprobe=int(h("ivf_nprobe", 32)),
+        seed=seed,
+    )
+    index = ReplayNeighbourIndex(
+        ctx["normalizer"],
+        nn_index,
+        max_points=int(h("max_index_points", 100_000)),
+        hindsight_fraction=float(h("hindsight_fraction", 0.5)),
+        goal_space="relative" if h("relative_goals", True) else "absolute",
+        generator=torch.Generator().manual_seed(seed + 1),
+    )
+    replay_k = float(_get(cfg, "replay.replay_k", 4))
+    if h("curriculum", True):
+        sampler = HCGSampler(
+            index,
+            replay_k=replay_k,
+            num_candidates=int(h("num_candidates", 8)),
+            curriculum=ClusterSkewedGMM(alpha=float(h("alpha", -0.5))),
+        )
+    else:
+        sampler = HERSampler("future", replay_k=replay_k)
+    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[str(h("neighbour_dtype", "float32"))]
+    loss = _ddpg_loss(
+        cfg,
+        ctx,
+        cls=HCGDDPGLoss,
+        index=index,
+        lipschitz=float(h("lipschitz", 5.0)),
+        eps2=float(h("eps2", 1.0)),
+        use_bound=bool(h("lower_bound", True)),
+        neighbour_dtype=dtype,
+    )
+    hook = HCGHook(
+        index,
+        sampler if isinstance(sampler, HCGSampler) else None,
+        loss,
+        rebuild_every=int(h("rebuild_every", 50)),
+        curriculum_every=int(h("curriculum_every", 10)),
+        validity_points=int(h("validity_points", 4096)),
+        generator=torch.Generator().manual_seed(seed + 2),
+    )
+    return {
+        "sampler": sampler,
+        "transform": Compose(HERRelabel(ctx["reward_fn"], sampler=sampler), RelativeGoal()),
+        "loss": loss,
+        "hooks": [hook],
     }

@@ -1,0 +1,178 @@
+"""DDPG with the HCG value target of Eqs. 4 to 6."""
+from __future__ import annotations
+
+import contextlib
+from typing import TYPE_CHECKING
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+
+from torchrl_hcg.objectives.bounds import hcg_next_value, likelihood, lipschitz_bound
+from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
+
+if TYPE_CHECKING:  # the data package imports objectives.bounds
+    from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
+
+
+class HCGDDPGLoss(GoalDDPGLoss):
+    """:class:`~torchrl_hcg.objectives.GoalDDPGLoss` whose bootstrap value is Eq. 6.
+
+    For each next state ``(s_{t+1}, g̃)`` of the batch, its neighbours ``(s^i, g̃^i, a^i)``
+    within ``ε1`` are taken from the index, and with the *target* networks:
+
+    * ``F = 1 / max_i |Q'(s, g, π'(s, g)) - Q'(s^i, g^i, π'(s^i, g^i))|`` (Eq. 4);
+    * if ``F > ε2`` (familiar) or there is no neighbour, the usual
+      ``Q'(s_{t+1}, g, π'(s_{t+1}, g))``;
+    * otherwise ``max_i [Q'(s^i, g^i, a^i) - L·d_i]`` (Eq. 6, second case).
+
+    The target ``r + γ·value`` is then clipped to ``[-1/(1-γ), 0]`` as in the base class.
+    Networks take the desired goal (and whatever ``goal_input`` adds), as the paper does
+    ("in practice it takes g instead of g̃"); the neighbour search uses g̃.
+
+    Values at indexed points depend only on the target networks, which move once per
+    cycle: they are cached per indexed point and recomputed after
+    :meth:`invalidate_cache` (call it after each target update; the trainer's
+    :class:`~torchrl_hcg.trainers.HCGHook` does) or an index rebuild.
+
+    Args:
+        actor_network, value_network: as for :class:`~torchrl_hcg.objectives.GoalDDPGLoss`.
+        index: the :class:`~torchrl_hcg.data.ReplayNeighbourIndex`.
+
+    Keyword Args:
+        lipschitz: ``L`` of Eqs. 5 and 6.
+        eps2: likelihood threshold ``ε2``.
+        use_bound: False gives the plain DDPG target (ablation) while still logging F.
+        neighbour_dtype: ``torch.bfloat16`` runs the neighbours' forward passes under CPU
+            autocast (see ``benchmarks/hcg_overhead.py`` for its error against fp32).
+        **kwargs: passed to :class:`~torchrl_hcg.objectives.GoalDDPGLoss`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_hcg.data import NeighbourIndex, ReplayNeighbourIndex
+        >>> from torchrl_hcg.modules import make_goal_actor_critic
+        >>> actor, critic, norm = make_goal_actor_critic(4, 2, 2, hidden=(16,))
+        >>> index = ReplayNeighbourIndex(norm, NeighbourIndex(num_clusters=2))
+        >>> loss = HCGDDPGLoss(actor, critic, index, gamma=0.9)
+        >>> obs = {"observation": torch.zeros(3, 4), "desired_goal": torch.zeros(3, 2),
+        ...        "achieved_goal": torch.zeros(3, 2)}
+        >>> td = TensorDict({**obs, "action": torch.zeros(3, 2), "next": {**obs,
+        ...     "reward": -torch.ones(3, 1), "done": torch.zeros(3, 1, dtype=torch.bool),
+        ...     "terminated": torch.zeros(3, 1, dtype=torch.bool)}}, [3])
+        >>> float(loss(td)["hcg/replaced_fraction"])  # empty index: no neighbours, usual target
+        0.0
+    """
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        value_network: TensorDictModule,
+        index: ReplayNeighbourIndex,
+        *,
+        lipschitz: float = 5.0,
+        eps2: float = 1.0,
+        use_bound: bool = True,
+        neighbour_dtype: torch.dtype = torch.float32,
+        **kwargs,
+    ) -> None:
+        super().__init__(actor_network, value_network, **kwargs)
+        if lipschitz < 0:
+            raise ValueError(f"lipschitz (L) must be >= 0, got {lipschitz}.")
+        if eps2 < 0:
+            raise ValueError(f"eps2 must be >= 0, got {eps2}.")
+        if neighbour_dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"neighbour_dtype must be torch.float32 or torch.bfloat16, got {neighbour_dtype}.")
+        self.__dict__["index"] = index
+        self.lipschitz = float(lipschitz)
+        self.eps2 = float(eps2)
+        self.use_bound = use_bound
+        self.neighbour_dtype = neighbour_dtype
+        self._cache_version = -1
+        self._cache_q_pi: torch.Tensor | None = None
+        self._cache_q_a: torch.Tensor | None = None
+        self._cache_ok: torch.Tensor | None = None
+
+    # ------------------------------------------------------------------ cache
+    def invalidate_cache(self) -> None:
+        """Forget cached neighbour values (the target networks moved)."""
+        self._cache_version = -1
+
+    def _autocast(self):
+        if self.neighbour_dtype is torch.bfloat16:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    @torch.no_grad()
+    def target_values(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(Q'(s, g, π'(s, g)), Q'(s, g, a))`` of the points in ``td`` with the target networks."""
+        action_key = self.actor_network.out_keys[0]
+        with self._autocast():
+            pi = self.call_net("target_actor", td)
+            both = torch.cat([td.get(action_key), pi.to(td.get(action_key).dtype)], 0)
+            td2 = td.select(*self.value_network.in_keys, strict=False)
+            td2 = torch.cat([td2, td2], 0)
+            q = self.call_net("target_value", td2, **{action_key: both}).squeeze(-1).float()
+        n = td.shape[0]
+        return q[n:], q[:n]
+
+    @torch.no_grad()
+    def neighbour_values(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cached ``(Q'(s^i, g^i, π'(s^i, g^i)), Q'(s^i, g^i, a^i))`` of indexed points ``idx``."""
+        m = self.index.num_points
+        if self._cache_version != self.index.version or self._cache_ok is None or self._cache_ok.numel() != m:
+            self._cache_q_pi = torch.zeros(m)
+            self._cache_q_a = torch.zeros(m)
+            self._cache_ok = torch.zeros(m, dtype=torch.bool)
+            self._cache_version = self.index.version
+        need = idx[~self._cache_ok[idx]].unique()
+        if need.numel():
+            q_pi, q_a = self.target_values(self.index.index.payload[need])
+            self._cache_q_pi[need] = q_pi
+            self._cache_q_a[need] = q_a
+            self._cache_ok[need] = True
+        return self._cache_q_pi[idx], self._cache_q_a[idx]
+
+    # ------------------------------------------------------------------ Eq. 6
+    @torch.no_grad()
+    def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        nxt = tensordict.get("next")
+        q_policy = self._target_actor_value(nxt)
+        zero = torch.zeros(())
+        if self.index.is_empty:
+            return q_policy, {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
+        nb = self.index.query(nxt)
+        mask, ids, dist = nb["mask"], nb["index"], nb["distance"]
+        q_nb_pi = torch.zeros(mask.shape)
+        q_nb_a = torch.zeros(mask.shape)
+        if mask.any():
+            q_nb_pi[mask], q_nb_a[mask] = self.neighbour_values(ids[mask])
+        has_nb = mask.any(-1)
+        F = likelihood(q_policy, q_nb_pi, mask)
+        bound = lipschitz_bound(q_nb_a, dist, mask, self.lipschitz)
+        value, replaced = hcg_next_value(q_policy, F, bound, has_nb, self.eps2)
+        if not self.use_bound:
+            value, replaced = q_policy, torch.zeros_like(replaced)
+        finite_F = F[has_nb & torch.isfinite(F)]
+        info = {
+            "hcg/replaced_fraction": replaced.float().mean(),
+            "hcg/neighbour_fraction": has_nb.float().mean(),
+            "hcg/mean_neighbours": mask.sum(-1).float().mean(),
+            "hcg/mean_F": finite_F.mean() if finite_F.numel() else torch.tensor(float("nan")),
+            "hcg/unfamiliar_fraction": (has_nb & (F <= self.eps2)).float().mean(),
+            "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else torch.tensor(float("nan")),
+        }
+        return value, info
+
+    @torch.no_grad()
+    def validity(self, points: TensorDictBase, exclude: torch.Tensor | None = None) -> torch.Tensor:
+        """``F > ε2`` (Eq. 4) of augmented states ``points`` with their indexed neighbours;
+        points without neighbours are not valid (their visitation is unexplored)."""
+        q_self, _ = self.target_values(points)
+        nb = self.index.query(points, exclude=exclude)
+        mask = nb["mask"]
+        q_nb = torch.zeros(mask.shape)
+        if mask.any():
+            q_nb[mask], _ = self.neighbour_values(nb["index"][mask])
+        F = likelihood(q_self, q_nb, mask)
+        return mask.any(-1) & (F > self.eps2)
