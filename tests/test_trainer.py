@@ -55,7 +55,9 @@ def test_checkpoint_round_trip(tmp_path):
     assert resumed.counters.grad_steps == trainer.counters.grad_steps
     rb0, rb1 = trainer.replay_buffer, resumed.replay_buffer
     assert len(rb0) == len(rb1)
-    assert (rb0.storage._storage == rb1.storage._storage).all()
+    rows = rb0.storage.shape[0]  # filled rows (the storage is preallocated to capacity)
+    assert rows == 6
+    assert (rb0.storage._storage[:rows] == rb1.storage._storage[:rows]).all()
     assert torch.equal(trainer.normalizer.obs.mean, resumed.normalizer.obs.mean)
     for k, v in trainer.loss.state_dict().items():
         assert torch.equal(v, resumed.loss.state_dict()[k]), k

@@ -21,11 +21,11 @@ class HCGSampler(HERSampler):
 
     Transitions and the relabelling mask are drawn exactly as HER does. For each
     relabelled transition ``(e, t)`` the sampler draws ``num_candidates`` HER-``future``
-    goals of the same episode and keeps one by sampling-importance-resampling with
-    weights ``p_i(g̃_c)``, the density of the candidate's goal feature (relative goal
-    ``g_c - ag_t`` by default) under the current GMM. Goals therefore never leave the
-    episode's future achieved goals, and the draw is skewed toward the GMM, which the
-    curriculum moves toward rare clusters (α < 0). Before the first curriculum update
+    goals of the same episode and keeps one by sampling-importance-resampling toward
+    the GMM ``p_i`` of the candidates' goal features (relative goal ``g_c - ag_t`` by
+    default), see :meth:`log_weights`. Goals therefore never leave the episode's future
+    achieved goals, and the draw follows the curriculum, which α < 0 moves toward the
+    clusters under-represented so far. Before the first curriculum update
     (:meth:`update_curriculum`) it is plain HER ``future``.
 
     The clusters of the relabelled experiences it draws are counted (``p_he`` of
@@ -39,6 +39,8 @@ class HCGSampler(HERSampler):
         num_candidates: SIR candidates per relabelled transition (1 = HER future).
         curriculum: the :class:`~torchrl_hcg.data.ClusterSkewedGMM` (α lives there).
         use_curriculum: False turns the curriculum off (ablation): plain HER future goals.
+        weighting: SIR weights, ``"ratio"`` (toward ``p_i``, default) or ``"density"``
+            (``∝ p_i``), see :meth:`log_weights`.
 
     Examples:
         >>> import torch
@@ -72,6 +74,7 @@ class HCGSampler(HERSampler):
         num_candidates: int = 8,
         curriculum: ClusterSkewedGMM | None = None,
         use_curriculum: bool = True,
+        weighting: str = "ratio",
         goal_key: str = "her_goal",
         mask_key: str = "her_mask",
     ) -> None:
@@ -82,6 +85,9 @@ class HCGSampler(HERSampler):
         self.num_candidates = int(num_candidates)
         self.curriculum = curriculum if curriculum is not None else ClusterSkewedGMM()
         self.use_curriculum = use_curriculum
+        if weighting not in ("ratio", "density"):
+            raise ValueError(f"weighting must be 'ratio' or 'density', got {weighting!r}.")
+        self.weighting = weighting
         self._he_counts: torch.Tensor | None = None
         self._last_stats: dict[str, float] = {}
 
@@ -111,10 +117,26 @@ class HCGSampler(HERSampler):
         cand = read_storage(storage, self.achieved_goal_key, (ep_c, t_c + offset)).view(B, C, -1)
         ag = read_storage(storage, "achieved_goal", (ep, t))
         feat = self.index.goal_feature(cand, ag.unsqueeze(1).expand_as(cand))
-        logp = self.curriculum.log_prob(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
-        weights = torch.softmax(logp.double(), -1).float()
+        logw = self.log_weights(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
+        weights = torch.softmax(logw.double(), -1).float()
         choice = torch.multinomial(weights, 1, generator=self._generator()).squeeze(-1)
         return cand[torch.arange(B), choice]
+
+    def log_weights(self, goal_features: torch.Tensor) -> torch.Tensor:
+        """Log SIR weights of candidate goal features.
+
+        ``"ratio"`` (default): ``log p_{i+1}(g̃) - log q(g̃)`` with ``q = Σ_k p_he(k) N_k``,
+        the same Gaussians weighted by the clusters of the hindsight experiences drawn so
+        far (the proposal): resampling then moves the drawn goals toward ``p_{i+1}``.
+        ``"density"``: ``log p_{i+1}(g̃)``, which also sharpens toward the GMM's modes.
+        """
+        if self.weighting == "density":
+            return self.curriculum.log_prob(goal_features)
+        comp = self.curriculum.distribution.component_distribution
+        lp = comp.log_prob(goal_features.unsqueeze(-2))  # [N, K]
+        log_target = torch.logsumexp(lp + self.curriculum.cluster_weights.clamp_min(1e-30).log(), -1)
+        log_prop = torch.logsumexp(lp + self.curriculum.p_he.clamp_min(1e-30).log(), -1)
+        return log_target - log_prop
 
     def _count_hindsight(self, storage, ep, t, goals) -> None:
         """Accumulates the cluster histogram of the hindsight experiences drawn (p_he)."""

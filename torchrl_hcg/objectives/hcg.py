@@ -104,15 +104,19 @@ class HCGDDPGLoss(GoalDDPGLoss):
         return contextlib.nullcontext()
 
     @torch.no_grad()
-    def target_values(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(Q'(s, g, π'(s, g)), Q'(s, g, a))`` of the points in ``td`` with the target networks."""
+    def target_values(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(Q'(s, g, π'(s, g)), Q'(s, g, a))`` of the points in ``td`` with the target
+        networks, in one batched critic call; the second is ``None`` if ``td`` has no action."""
         action_key = self.actor_network.out_keys[0]
+        action = td.get(action_key, None)
         with self._autocast():
             pi = self.call_net("target_actor", td)
-            both = torch.cat([td.get(action_key), pi.to(td.get(action_key).dtype)], 0)
-            td2 = td.select(*self.value_network.in_keys, strict=False)
-            td2 = torch.cat([td2, td2], 0)
-            q = self.call_net("target_value", td2, **{action_key: both}).squeeze(-1).float()
+            if action is None:
+                return self.call_net("target_value", td, **{action_key: pi}).squeeze(-1).float(), None
+            sub = td.select(*self.value_network.in_keys, strict=False)
+            sub = torch.cat([sub, sub], 0)
+            both = torch.cat([action, pi.to(action.dtype)], 0)
+            q = self.call_net("target_value", sub, **{action_key: both}).squeeze(-1).float()
         n = td.shape[0]
         return q[n:], q[:n]
 

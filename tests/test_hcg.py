@@ -1,0 +1,135 @@
+"""tests for torchrl_hcg.objectives.hcg: the Eq. 6 target inside the loss, by hand"""
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_hcg.data import NeighbourIndex, ReplayNeighbourIndex
+from torchrl_hcg.modules import GoalNormalizer
+from torchrl_hcg.objectives import HCGDDPGLoss
+
+GAMMA = 0.9
+
+
+class ZeroActor(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.w = nn.Parameter(torch.zeros(1))
+
+    def forward(self, obs, dg, ag):
+        return torch.zeros(*obs.shape[:-1], 1) * self.w
+
+
+class LinearCritic(nn.Module):
+    """Q(s, g, a) = -s_0 + a_0."""
+
+    def __init__(self):
+        super().__init__()
+        self.w = nn.Parameter(torch.ones(1))
+
+    def forward(self, obs, dg, ag, a):
+        return self.w * (-obs[..., :1] + a[..., :1])
+
+
+def _loss(eps2, lipschitz, use_bound=True):
+    keys = ["observation", "desired_goal", "achieved_goal"]
+    actor = TensorDictModule(ZeroActor(), in_keys=keys, out_keys=["action"])
+    critic = TensorDictModule(LinearCritic(), in_keys=[*keys, "action"], out_keys=["state_action_value"])
+    # a fresh normaliser is the identity (mean 0, std 1): features are the raw values
+    index = ReplayNeighbourIndex(GoalNormalizer(1, 1), NeighbourIndex(num_clusters=1, num_neighbours=4, radius=1.0))
+    # indexed points (s, g, ag, a): P1 s=2.5, g~=0, a=+1; P2 s=1.5, g~=0.2, a=-1; P3 s=-4 (far)
+    obs = torch.tensor([[2.5], [1.5], [-4.0]])
+    dg = torch.tensor([[0.0], [0.2], [0.0]])
+    ag = torch.zeros(3, 1)
+    payload = TensorDict({"observation": obs, "desired_goal": dg, "achieved_goal": ag,
+                          "action": torch.tensor([[1.0], [-1.0], [0.0]]), "goal_feature": dg - ag}, [3])
+    index.index.build(obs, dg - ag, payload)
+    index.version += 1
+    loss = HCGDDPGLoss(actor, critic, index, gamma=GAMMA, lipschitz=lipschitz, eps2=eps2, use_bound=use_bound, action_l2=0.0)
+    return loss
+
+
+def _batch(next_s):
+    n = len(next_s)
+    s = torch.tensor(next_s).view(n, 1)
+    z = torch.zeros(n, 1)
+    return TensorDict({"observation": s, "desired_goal": z, "achieved_goal": z, "action": z,
+                       "next": {"observation": s, "desired_goal": z, "achieved_goal": z, "reward": -torch.ones(n, 1),
+                                "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+
+
+def test_unfamiliar_state_uses_lipschitz_bound():
+    # next state s=2, g~=0: Q'(s, pi) = -2. Neighbours: P1 d=0.5, P2 d=0.5+0.2=0.7 (P3 beyond eps1).
+    # Eq. 4: F = 1/max(|-2 - -2.5|, |-2 - -1.5|) = 1/0.5 = 2  <=  eps2 = 3: unfamiliar.
+    # Eq. 6: max(Q(P1, a1) - L d1, Q(P2, a2) - L d2) = max(-1.5 - 2*0.5, -2.5 - 2*0.7) = -2.5
+    # target = r + gamma * (-2.5) = -1 - 2.25 = -3.25
+    loss = _loss(eps2=3.0, lipschitz=2.0)
+    target, info = loss.value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-3.25])
+    assert info["hcg/replaced_fraction"].item() == 1.0
+    assert info["hcg/mean_F"].item() == pytest.approx(2.0)
+    assert info["hcg/bound_gap"].item() == pytest.approx(-2.5 - -2.0)
+
+
+def test_familiar_state_keeps_usual_target():
+    # F = 2 > eps2 = 1: familiar, value Q'(s, pi) = -2, target = -1 + 0.9 * -2 = -2.8
+    loss = _loss(eps2=1.0, lipschitz=2.0)
+    target, info = loss.value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-2.8])
+    assert info["hcg/replaced_fraction"].item() == 0.0
+
+
+def test_no_neighbour_keeps_usual_target_and_mixed_batch():
+    # s=4: no indexed point within eps1 = 1 -> usual target -1 + 0.9 * -4 = -4.6
+    loss = _loss(eps2=3.0, lipschitz=2.0)
+    target, info = loss.value_target(_batch([2.0, 4.0]))
+    assert target.tolist() == pytest.approx([-3.25, -4.6])
+    assert info["hcg/neighbour_fraction"].item() == 0.5
+    assert info["hcg/replaced_fraction"].item() == 0.5
+
+
+def test_bound_switch_off_and_cache():
+    loss = _loss(eps2=3.0, lipschitz=2.0, use_bound=False)
+    target, info = loss.value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-2.8])
+    assert info["hcg/unfamiliar_fraction"].item() == 1.0  # still measured
+    q_pi, q_a = loss.neighbour_values(torch.tensor([0, 1]))
+    assert q_pi.tolist() == [-2.5, -1.5] and q_a.tolist() == [-1.5, -2.5]
+    assert bool(loss._cache_ok[:2].all()) and not bool(loss._cache_ok[2])
+    loss.invalidate_cache()
+    loss.neighbour_values(torch.tensor([2]))
+    assert bool(loss._cache_ok[2]) and not bool(loss._cache_ok[0])
+
+
+def test_target_is_clipped_after_bound():
+    # s=2 with a huge L: bound = max(-1.5 - 100*0.5, ...) = -51.5 -> -1 + 0.9 * -51.5 < -10 -> clipped to -10
+    loss = _loss(eps2=3.0, lipschitz=100.0)
+    target, _ = loss.value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-1.0 / (1 - GAMMA)])
+
+
+def test_validity_of_indexed_points():
+    loss = _loss(eps2=3.0, lipschitz=2.0)
+    pts = loss.index.index.payload
+    # P1 vs P2: d = 1 + 0.2 > eps1, so each has no neighbour but itself (excluded): not valid
+    assert loss.validity(pts, exclude=torch.arange(3)).tolist() == [False, False, False]
+    loss.eps2 = 0.0
+    q = _batch([2.0])["next"]
+    assert loss.validity(q).tolist() == [True]  # F = 2 > 0 with two neighbours
+
+
+def test_bf16_neighbours_close_to_fp32():
+    loss = _loss(eps2=3.0, lipschitz=2.0)
+    fp32 = loss.value_target(_batch([2.0, 1.8, 2.2]))[0]
+    loss.neighbour_dtype = torch.bfloat16
+    loss.invalidate_cache()
+    bf16 = loss.value_target(_batch([2.0, 1.8, 2.2]))[0]
+    assert torch.allclose(fp32, bf16, atol=0.05)
+
+
+def test_bad_hyperparameters():
+    with pytest.raises(ValueError, match="lipschitz"):
+        _loss(eps2=1.0, lipschitz=-1.0)
+    with pytest.raises(ValueError, match="eps2"):
+        _loss(eps2=-1.0, lipschitz=1.0)

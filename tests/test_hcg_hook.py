@@ -1,0 +1,67 @@
+"""tests for torchrl_hcg.trainers.hcg (HCGHook) and the hcg replay kind, including learning"""
+import torch
+
+from torchrl_hcg.data import HCGSampler, HERSampler
+from torchrl_hcg.objectives import HCGDDPGLoss
+from torchrl_hcg.trainers import build_trainer
+from torchrl_hcg.trainers.hcg import HCGHook
+
+EASY = {"tolerance": 0.1, "action_scale": 0.2, "max_episode_steps": 20}
+
+
+def _cfg(hcg=None, **trainer):
+    return {
+        "seed": 0,
+        "env": {"name": "PointMassGoal-v0", "kwargs": EASY},
+        "replay": {"kind": "hcg", "size": 20_000},
+        "model": {"hidden": [64, 64]},
+        "optim": {"action_l2": 0.0},  # see tests/test_trainer.py
+        "hcg": {"rebuild_every": 10, "curriculum_every": 5, "num_clusters": 16, **(hcg or {})},
+        "trainer": {"epochs": 5, "cycles_per_epoch": 10, "updates_per_cycle": 40, "batch_size": 256,
+                    "test_episodes": 20, **trainer},
+    }
+
+
+def test_hcg_learns_point_mass_and_reports_diagnostics():
+    trainer = build_trainer(_cfg())
+    history = trainer.train()
+    last = history[-1]
+    assert history[0]["eval/success_rate"] < 0.5
+    assert last["eval/success_rate"] >= 0.9
+    hook = trainer.hooks[0]
+    assert isinstance(hook, HCGHook) and hook.index.num_points > 0
+    assert hook.sampler.curriculum.is_fitted
+    for key in ("hcg/entropy_p_he", "hcg/entropy_p_skewed", "hcg/gmm_spread", "hcg/valid_fraction",
+                "train/hcg/replaced_fraction", "train/hcg/mean_F", "train/hcg/bound_gap", "train/relabel_fraction"):
+        assert key in last, key
+    assert 0.0 <= last["train/hcg/replaced_fraction"] <= 1.0
+    assert last["train/hcg/neighbour_fraction"] > 0.5  # most next states have indexed neighbours
+
+
+def test_ablation_switches():
+    t = build_trainer(_cfg(hcg={"curriculum": False}, epochs=1, cycles_per_epoch=1))
+    assert type(t.replay_buffer.sampler) is HERSampler and t.hooks[0].sampler is None
+    t = build_trainer(_cfg(hcg={"lower_bound": False}, epochs=1, cycles_per_epoch=1))
+    assert isinstance(t.loss, HCGDDPGLoss) and not t.loss.use_bound
+    assert isinstance(t.replay_buffer.sampler, HCGSampler)
+    t = build_trainer(_cfg(hcg={"relative_goals": False}, epochs=1, cycles_per_epoch=1))
+    assert t.hooks[0].index.goal_space == "absolute"
+
+
+def test_hook_rebuilds_lazily_and_resume_restores_curriculum(tmp_path):
+    cfg = _cfg(epochs=1, cycles_per_epoch=10, updates_per_cycle=5, test_episodes=2)
+    trainer = build_trainer(cfg, run_dir=tmp_path)
+    hook = trainer.hooks[0]
+    versions = []
+    for _ in range(7):  # 2 episodes a cycle, rebuild every 10 episodes
+        trainer.collect()
+        versions.append(hook.index.version)
+    assert versions == [1, 1, 1, 1, 1, 2, 2]
+    trainer.train()
+    probe = torch.randn(8, 2)
+    lp = trainer.replay_buffer.sampler.curriculum.log_prob(probe)
+    resumed = build_trainer(_cfg(epochs=2, cycles_per_epoch=10, updates_per_cycle=5, test_episodes=2), run_dir=tmp_path)
+    resumed.load_checkpoint(tmp_path)
+    assert torch.equal(resumed.replay_buffer.sampler.curriculum.log_prob(probe), lp)
+    resumed.train()
+    assert resumed.hooks[0].index.num_points > 0 and resumed.counters.epoch == 2
