@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import faiss
 import hydra
 from hydra.core.hydra_config import HydraConfig
 import torch
@@ -26,6 +27,7 @@ log = logging.getLogger("ddpg_hcg")
 def main(cfg: DictConfig) -> dict:
     validate_config(cfg)
     torch.set_num_threads(int(cfg.threads))
+    faiss.omp_set_num_threads(int(cfg.threads))  # OpenMP waiting on a busy core costs 5x in queries
     run_dir = Path(cfg.resume) if cfg.resume else Path(cfg.logger.run_dir)
     if run_dir.name == "checkpoint":
         run_dir = run_dir.parent

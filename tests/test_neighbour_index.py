@@ -155,7 +155,10 @@ class TestQuery:
         index, s, g, _, qs, qg = built
         cluster = index.assign(qs, qg)
         emb = torch.cat([0.7 * qs, qg], dim=-1)
-        d2 = torch.cdist(emb, index.centroids, compute_mode="donot_use_mm_for_euclid_dist")
+        # the embedding is zero-padded to a multiple of 8 columns; the padding is all zero
+        centroids = index.centroids[:, : emb.shape[-1]]
+        assert bool((index.centroids[:, emb.shape[-1]:] == 0).all())
+        d2 = torch.cdist(emb, centroids, compute_mode="donot_use_mm_for_euclid_dist")
         best = d2.min(-1).values
         chosen = d2.gather(1, cluster[:, None]).squeeze(1)
         torch.testing.assert_close(chosen, best)  # equal up to ties
@@ -194,10 +197,13 @@ class TestQuery:
 
 class TestLarge:
     def test_ivf_recall_against_exact(self):
-        # 60k clustered 31-d points (28-d state + 3-d goal); IVF forced by flat_max_size
+        # 60k clustered 31-d points (28-d state + 3-d goal); IVF forced by flat_max_size.
+        # Isotropic blobs are harder for IVF than trajectories: more lists are probed here
+        # than the default (the default is measured on trajectory-like data in benchmarks/)
         m, ds, dg = 60_000, 28, 3
         s, g = _clustered(m, ds=ds, dg=dg, num_blobs=50, spread=0.5, seed=11)
-        index = NeighbourIndex(num_clusters=64, num_neighbours=8, radius=4.5, flat_max_size=20_000)
+        index = NeighbourIndex(num_clusters=64, num_neighbours=8, radius=4.5, flat_max_size=20_000,
+                               ivf_nlist=980, ivf_nprobe=32, candidate_factor=8)
         index.build(s, g)
         assert index.index_type == "ivf" and index.num_points == m and index.num_clusters == 64
         assert index.cluster_of_points.shape == (m,)

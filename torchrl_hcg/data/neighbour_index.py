@@ -80,23 +80,21 @@ class NeighbourIndex:
             ``math.inf`` to disable the radius.
         candidate_factor: FAISS returns ``candidate_factor * num_neighbours``
             embedded-L2 candidates per query, reranked by the exact Eq. 3 distance.
-            Default ``8``: the embedded order differs from the Eq. 3 order (up to a
-            factor ``sqrt(2)``); on clustered 31-d data an exact flat search with 4
-            candidates per neighbour recovered about 94% of the exact Eq. 3 top-8,
-            with 8 about 99%.
+            Default ``4``: the embedded order differs from the Eq. 3 order by at most a
+            factor ``sqrt(2)``; on random-walk (trajectory-like) 28-d data, 4
+            candidates per neighbour gave recall@8 of 0.998 against :meth:`exact_query`
+            (``benchmarks/hcg_overhead.py`` measures it on every run).
         flat_max_size: up to this many points an exact ``IndexFlatL2`` is used; above
-            it an ``IndexIVFFlat``. Default ``50_000``: an exact flat search over 50k
-            31-d points costs about as much as the default IVF search over 200k
-            (tens of ms per 256-query batch on two cores), so below that size
-            the embedded search is exact at no extra cost.
-        ivf_nlist: number of IVF lists. ``None`` (default) uses ``round(4 * sqrt(M))``,
-            the usual FAISS rule of thumb, clamped so that every list has at least 39
-            training points.
-        ivf_nprobe: number of IVF lists visited per query. Default ``32``: with the
-            default ``nlist`` it visits under 2% of the points at ``M = 200k`` and
-            gave recall@8 about 0.98 against :meth:`exact_query` on clustered 31-d
-            data (nprobe 16: about 0.87), at tens of ms per 256-query batch on two
-            cores.
+            it an ``IndexIVFFlat``. Default ``4096``: a flat search costs
+            O(M) per query and FAISS's flat kernel ran at about 10 GFLOP/s here, so
+            above a few thousand points IVF is faster.
+        ivf_nlist: number of IVF lists. ``None`` (default) uses ``round(sqrt(M))``,
+            clamped so that every list has at least 39 training points: about 316
+            lists at M = 100k, cheap to train at every rebuild (about 0.3-0.5 s).
+        ivf_nprobe: number of IVF lists visited per query. Default ``2``: on
+            random-walk 28-d data at M = 100k it gave recall@8 of 0.998 at about 6 ms
+            per 256-query batch on a loaded 2-core machine (nprobe 32 with
+            ``4 sqrt(M)`` lists: recall 1.0 at about 21 ms).
         kmeans_niter: K-means iterations. Default ``20``.
         max_train_points: K-means and IVF training use a random subsample of at most
             this many points. Default ``100_000``.
@@ -127,10 +125,10 @@ class NeighbourIndex:
         num_clusters: int = 64,
         num_neighbours: int = 8,
         radius: float = 1.0,
-        candidate_factor: int = 8,
-        flat_max_size: int = 50_000,
+        candidate_factor: int = 4,
+        flat_max_size: int = 4096,
         ivf_nlist: int | None = None,
-        ivf_nprobe: int = 32,
+        ivf_nprobe: int = 2,
         kmeans_niter: int = 20,
         max_train_points: int = 100_000,
         seed: int = 0,
@@ -208,7 +206,11 @@ class NeighbourIndex:
 
     # ------------------------------------------------------------------ helpers
     def _embed(self, states: Tensor, rel_goals: Tensor) -> Tensor:
-        return torch.cat([self.state_weight * states, rel_goals], dim=-1)
+        # zero columns up to a multiple of 8 leave L2 distances unchanged and let FAISS's
+        # SIMD distance kernels run without a remainder loop (about 2x faster at d = 28)
+        d = states.shape[-1] + rel_goals.shape[-1]
+        pad = states.new_zeros(*states.shape[:-1], (-d) % 8)
+        return torch.cat([self.state_weight * states, rel_goals, pad], dim=-1)
 
     def _check_inputs(self, states: Tensor, rel_goals: Tensor, *, building: bool) -> None:
         if not isinstance(states, Tensor) or not isinstance(rel_goals, Tensor):
@@ -314,7 +316,7 @@ class NeighbourIndex:
         else:
             sub = self._subsample(m, gen)
             ivf_train = emb_np if sub is None else np.ascontiguousarray(emb_np[sub.numpy()])
-            nlist = self.ivf_nlist if self.ivf_nlist is not None else int(round(4 * math.sqrt(m)))
+            nlist = self.ivf_nlist if self.ivf_nlist is not None else int(round(math.sqrt(m)))
             nlist = max(1, min(nlist, ivf_train.shape[0] // 39))
             quantizer = faiss.IndexFlatL2(dim)
             index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_L2)

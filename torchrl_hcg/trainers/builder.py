@@ -291,16 +291,13 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
     switchable (``hcg.curriculum``, ``hcg.lower_bound``, ``hcg.relative_goals``)."""
     h = lambda key, default: _get(cfg, f"hcg.{key}", default)  # noqa: E731
     seed = ctx["seed"]
+    # unset keys keep the documented defaults of NeighbourIndex
+    index_keys = {
+        "state_weight": float, "num_clusters": int, "num_neighbours": int, "radius": float,
+        "candidate_factor": int, "flat_max_size": int, "ivf_nlist": int, "ivf_nprobe": int,
+    }
     nn_index = NeighbourIndex(
-        state_weight=float(h("state_weight", 1.0)),
-        num_clusters=int(h("num_clusters", 64)),
-        num_neighbours=int(h("num_neighbours", 8)),
-        radius=float(h("radius", 1.0)),
-        candidate_factor=int(h("candidate_factor", 8)),
-        flat_max_size=int(h("flat_max_size", 50_000)),
-        ivf_nlist=h("ivf_nlist", None),
-        ivf_nprobe=int(h("ivf_nprobe", 32)),
-        seed=seed,
+        seed=seed, **{k: cast(h(k, None)) for k, cast in index_keys.items() if h(k, None) is not None}
     )
     index = ReplayNeighbourIndex(
         ctx["normalizer"],
@@ -320,7 +317,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         )
     else:
         sampler = HERSampler("future", replay_k=replay_k)
-    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[str(h("neighbour_dtype", "float32"))]
+    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[str(h("neighbour_dtype", "bfloat16"))]
     loss = _ddpg_loss(
         cfg,
         ctx,
