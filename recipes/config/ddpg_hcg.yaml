@@ -11,7 +11,7 @@ env:
   kwargs: {}          # passed to make_goal_env (gym.make kwargs, or PointMassGoalEnv options)
 
 replay:
-  kind: her           # her (the next issue adds hcg and makes it the default)
+  kind: hcg           # hcg | her (vanilla HER, everything else equal)
   strategy: future    # future | final | episode | random
   replay_k: 4         # relabel probability 1 - 1/(1+k) = 0.8
   size: 1000000       # transitions (rounded down to whole episodes)
@@ -35,6 +35,29 @@ optim:
 explore:
   noise_eps: 0.2
   random_eps: 0.3
+
+# HCG (replay.kind=hcg); every choice is explained in docs/method.md
+hcg:
+  curriculum: true        # ablation switch: false = HER future goals (no GMM curriculum)
+  lower_bound: true       # ablation switch: false = the usual DDPG target (F still logged)
+  relative_goals: true    # ablation switch: false = index/curriculum on g instead of g~ = g - g_s
+  num_clusters: 64        # K, k-means clusters (Sec. 3.2)
+  state_weight: 1.0       # l of Eq. 3 (on normalised features)
+  num_neighbours: 8       # n
+  radius: 1.0             # eps1, neighbourhood radius of Eq. 3 (normalised units)
+  lipschitz: 5.0          # L of Eqs. 5-6
+  eps2: 1.0               # likelihood threshold of Eq. 6 (F <= eps2: use the bound)
+  alpha: -0.5             # skew exponent of p_he, in [-1, 0]
+  rebuild_every: 50       # episodes between index / k-means rebuilds
+  curriculum_every: 10    # cycles between curriculum (GMM) updates
+  validity_points: 4096   # indexed experiences whose F is evaluated per curriculum update
+  max_index_points: 100000
+  hindsight_fraction: 0.5 # share of indexed points under build-time hindsight goals
+  num_candidates: 8       # SIR candidates per relabelled transition
+  neighbour_dtype: bfloat16  # bfloat16 | float32 for the neighbours' forward passes
+  candidate_factor: 4     # FAISS candidates per neighbour, reranked by Eq. 3
+  flat_max_size: 4096     # flat FAISS index up to this many points, IVF above
+  ivf_nprobe: 2
 
 trainer:
   epochs: 50
