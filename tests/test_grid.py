@@ -1,0 +1,48 @@
+"""The grid runner on the small env: 2 methods × 2 seeds at tiny sizes, then a resume."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from torchrl_hcg.utils.grid import plan_grid
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "trainer.cycles_per_epoch=2", "trainer.updates_per_cycle=2", "trainer.batch_size=16",
+    "trainer.test_episodes=1", "replay.size=2000", "model.hidden=[16,16]", "logger.backends=[csv]",
+    "hcg.rebuild_every=2", "hcg.curriculum_every=1", "hcg.num_clusters=4",
+]
+
+
+def _grid(root, epochs):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(root), "--tasks", "PointMassGoal-v0",
+         "--methods", "her", "hcg", "--seeds", "0", "1", "--jobs", "2", "--", f"trainer.epochs={epochs}", *TINY],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "WANDB_MODE": "offline"},
+    )
+
+
+def _steps(run_dir):
+    return [json.loads(x)["env_steps"] for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_grid_runs_skips_finished_and_resumes(tmp_path):
+    out = _grid(tmp_path, 1)
+    assert out.returncode == 0, out.stderr[-3000:]
+    runs = plan_grid(tmp_path, ["PointMassGoal-v0"], ["her", "hcg"], [0, 1])
+    for r in runs:
+        assert r.done and (r.run_dir / "metrics.csv").exists() and (r.run_dir / "config.yaml").exists()
+        assert _steps(r.run_dir) == [100]  # 2 cycles × 2 episodes × T=25
+    assert (tmp_path / "figure2_success.png").exists()
+
+    # interrupt one run: it has a checkpoint at epoch 1 but no DONE marker; ask for 2 epochs
+    victim = runs[3]
+    (victim.run_dir / "DONE.json").unlink()
+    stamps = {r.run_dir: (r.run_dir / "metrics.jsonl").stat().st_mtime_ns for r in runs}
+    out = _grid(tmp_path, 2)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "skip PointMassGoal-v0/her/seed0" in out.stderr and "resume PointMassGoal-v0/hcg/seed1" in out.stderr
+    assert _steps(victim.run_dir) == [100, 200]  # continued from its checkpoint, nothing redone
+    for r in runs[:3]:
+        assert (r.run_dir / "metrics.jsonl").stat().st_mtime_ns == stamps[r.run_dir]  # untouched
