@@ -40,3 +40,18 @@ def test_bad_config_names_the_field(over, pattern):
 
 def test_good_config_passes():
     validate_config(_cfg())
+
+
+@pytest.mark.parametrize("kind", ["her", "hcg"])
+def test_hand_task_runs_through_the_same_code(kind):
+    from torchrl_hcg.trainers import build_trainer
+
+    cfg = {"env": {"name": "HandManipulateEgg-v1"}, "replay": {"kind": kind, "size": 5000},
+           "model": {"hidden": [16, 16]}, "hcg": {"rebuild_every": 2, "num_clusters": 4},
+           "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 2, "batch_size": 16, "test_episodes": 1}}
+    trainer = build_trainer(cfg)
+    history = trainer.train()
+    assert trainer.horizon == 100 and history[-1]["env_steps"] == 400
+    assert trainer.loss.gamma == pytest.approx(0.99)  # 1 - 1/T
+    if kind == "hcg":
+        assert trainer.hooks[0].index.num_points > 0  # relative goals of 7-d (position + quaternion) goals

@@ -326,17 +326,23 @@ class EBPSampler(HERSampler):
                 self._tree[stale] = self._energy[stale].pow(self.exponent)
 
     def draw_episodes(self, num_episodes: int, batch_size: int) -> torch.Tensor:
-        """Rows ``e ~ p ∝ E^(1/(temperature+0.01))`` over the first ``num_episodes`` rows."""
-        priority = self._energy[:num_episodes].pow(self.exponent)
-        total = float(priority.sum())
-        if not total > 0.0:  # every energy is zero: uniform, no 0/0
-            return self._randint(num_episodes, batch_size)
+        """Rows ``e ~ p ∝ E^(1/(temperature+0.01))`` over the first ``num_episodes`` rows.
+
+        With the segment tree a draw costs O(log N) per sample (no pass over all rows).
+        """
         if self._tree is None:
+            priority = self._energy[:num_episodes].pow(self.exponent)
+            if not float(priority.sum()) > 0.0:  # every energy is zero: uniform, no 0/0
+                return self._randint(num_episodes, batch_size)
             return torch.multinomial(priority, batch_size, replacement=True, generator=self._generator())
+        total = float(self._tree.query(0, num_episodes))
+        if not total > 0.0:
+            return self._randint(num_episodes, batch_size)
         mass = torch.rand(batch_size, generator=self._generator(), dtype=torch.float64) * total
         ep = torch.as_tensor(self._tree.scan_lower_bound(mass)).long().clamp_max(num_episodes - 1)
-        bad = priority[ep] == 0  # float round-off at a bucket edge: redraw those exactly
+        bad = self._energy[ep] == 0  # float round-off at a bucket edge: redraw those exactly
         if bool(bad.any()):
+            priority = self._energy[:num_episodes].pow(self.exponent)
             ep[bad] = torch.multinomial(priority, int(bad.sum()), replacement=True, generator=self._generator())
         return ep
 

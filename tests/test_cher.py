@@ -1,0 +1,155 @@
+import itertools
+import math
+
+import pytest
+import torch
+
+from torchrl_hcg.data import HERRelabel, make_episode_buffer
+from torchrl_hcg.data.cher import CHERSampler, facility_location, greedy_select, knn_similarity
+from helpers import coded_episodes, l2_reward
+
+T = 10
+
+
+def brute_force(sim, bias, k):
+    return max(float(facility_location(sim, bias, torch.tensor(s))) for s in itertools.combinations(range(sim.shape[0]), k))
+
+
+def episodes(ids):
+    """Coded episodes whose stored desired goal (id, T/2) lies among the achieved goals."""
+    td = coded_episodes(ids, T)
+    td["desired_goal"][..., 0] = td["observation"][..., 0]
+    td["desired_goal"][..., 1] = T / 2
+    td["next", "desired_goal"] = td["desired_goal"].clone()
+    return td
+
+
+def _buffer(sampler, seed=0, batch_size=32, transform=None):
+    return make_episode_buffer(
+        capacity=20 * T, horizon=T, sampler=sampler, batch_size=batch_size, transform=transform,
+        generator=torch.Generator().manual_seed(seed),
+    )
+
+
+def test_greedy_reaches_brute_force_optimum_on_constructed_case():
+    # two clusters {0, 1, 2} (item 1 central) and {3, 4}, and a loner 5 with a penalty
+    sim = torch.eye(6)
+    for i, j, s in [(0, 1, 0.9), (1, 2, 0.9), (0, 2, 0.5), (3, 4, 0.8)]:
+        sim[i, j] = sim[j, i] = s
+    bias = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, -0.5])
+    # k = 2: {1, 3}: 0.9 + 1 + 0.9 + 1 + 0.8 = 4.6 (5 costs 1 - 0.5 = 0.5 < 1.8 of cluster {3, 4})
+    sel = greedy_select(sim, bias, 2)
+    assert sorted(sel.tolist()) == [1, 3]
+    assert float(facility_location(sim, bias, sel)) == pytest.approx(brute_force(sim, bias, 2)) == pytest.approx(4.6)
+    # k = 3: {1, 3, 5}: 4.6 + 1 - 0.5 = 5.1; any other third item adds at most 0.2
+    sel = greedy_select(sim, bias, 3)
+    assert sorted(sel.tolist()) == [1, 3, 5] and len(set(sel.tolist())) == 3
+    assert float(facility_location(sim, bias, sel)) == pytest.approx(brute_force(sim, bias, 3)) == pytest.approx(5.1)
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_greedy_within_one_minus_one_over_e_on_random_cases(k):
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        x = torch.rand(6, 2, generator=gen)
+        sim = knn_similarity(x, num_neighbours=2)
+        bias = torch.zeros(6)  # monotone submodular: the bound holds
+        value = float(facility_location(sim, bias, greedy_select(sim, bias, k)))
+        opt = brute_force(sim, bias, k)
+        assert value <= opt + 1e-6 and value >= (1 - 1 / math.e) * opt - 1e-6
+
+
+def test_greedy_bias_and_stochastic_variant():
+    gen = torch.Generator().manual_seed(1)
+    sim = knn_similarity(torch.rand(40, 3, generator=gen), 5)
+    # a dominant modular term: the k largest biases are chosen
+    bias = -100.0 * torch.randperm(40, generator=gen).float()  # gaps of 100 > any coverage gain (<= 40)
+    assert set(greedy_select(sim, bias, 5).tolist()) == set(bias.topk(5).indices.tolist())
+    plain = greedy_select(sim, torch.zeros(40), 8)
+    # epsilon so small that each random subset holds every item left: the plain greedy
+    assert torch.equal(greedy_select(sim, torch.zeros(40), 8, stochastic=True, epsilon=1e-9), plain)
+    a = greedy_select(sim, torch.zeros(40), 8, stochastic=True, generator=torch.Generator().manual_seed(5))
+    b = greedy_select(sim, torch.zeros(40), 8, stochastic=True, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a, b) and a.unique().numel() == 8
+    with pytest.raises(ValueError, match="k must be in"):
+        greedy_select(sim, torch.zeros(40), 41)
+    with pytest.raises(ValueError, match=r"gain_bias must have shape \[40\]"):
+        greedy_select(sim, torch.zeros(4), 2)
+    with pytest.raises(ValueError, match="square"):
+        greedy_select(sim[:3], torch.zeros(3), 2)
+
+
+def test_knn_similarity():
+    x = torch.tensor([[0.0], [1.0], [3.0], [100.0]])
+    sim = knn_similarity(x, num_neighbours=1)
+    # edges 0-1 (d 1), 1-0 (1), 2-1 (2), 3-2 (97): mean d = 25.25
+    assert torch.equal(sim.diagonal(), torch.ones(4)) and torch.equal(sim, sim.T)
+    assert sim[0, 2] == 0 and sim[0, 3] == 0
+    assert sim[0, 1].item() == pytest.approx(math.exp(-1 / 25.25**2))
+    assert sim[2, 3].item() == pytest.approx(math.exp(-(97**2) / 25.25**2))
+    assert torch.equal(knn_similarity(torch.zeros(3, 2)), torch.ones(3, 3))  # identical goals
+
+
+def test_lambda_schedule_counts_sample_calls():
+    sampler = CHERSampler()
+    rb = _buffer(sampler, batch_size=16)
+    rb.extend(episodes(range(4)))
+    assert sampler.current_lambda == 1.0
+    for _ in range(5):
+        rb.sample()
+    assert sampler.learning_step == 5
+    assert sampler.last_lambda == pytest.approx(1.0001**4)  # the 5th call used step 4
+    assert sampler.current_lambda == pytest.approx(1.0001**5)
+    sampler.learning_step = 20_000
+    assert sampler.current_lambda == pytest.approx(math.exp(20_000 * math.log1p(1e-4)))  # about 7.39
+    restored = CHERSampler()
+    restored.load_state_dict(sampler.state_dict())
+    assert restored.learning_step == 20_000
+
+
+@pytest.mark.parametrize("stochastic", [True, False])
+def test_batch_size_goals_and_mask(stochastic):
+    sampler = CHERSampler(stochastic=stochastic)
+    rb = _buffer(sampler, batch_size=100, transform=HERRelabel(l2_reward(), sampler=sampler))
+    rb.extend(episodes(range(6)))
+    b = rb.sample()
+    assert b.shape == torch.Size([100]) and sampler.last_num_candidates == 200  # 128 : 64
+    ep_id, t = b["observation"][:, 0], b["observation"][:, 1]
+    assert b["index"][:, 0].unique().numel() > 1
+    m = b["her_mask"]
+    assert m.any() and (~m).any()
+    # relabelled: a future achieved goal of the same episode
+    assert torch.equal(b["her_goal"][:, 0], ep_id)
+    assert bool((b["her_goal"][:, 1] >= t + 1).all()) and bool((b["her_goal"][:, 1] <= T).all())
+    assert torch.equal(b["desired_goal"][m], b["her_goal"][m])
+    # not relabelled: the stored goal is kept
+    assert bool((b["desired_goal"][~m, 1] == T / 2).all())
+    odd = CHERSampler(num_candidates=96, num_selected=64)
+    rb = _buffer(odd, batch_size=33)
+    rb.extend(episodes(range(3)))
+    assert rb.sample()["her_goal"].shape == (33, 2) and odd.last_num_candidates == 50  # ceil(49.5)
+    with pytest.raises(ValueError, match="num_selected"):
+        CHERSampler(num_candidates=32, num_selected=64)
+
+
+def test_selection_prefers_goals_close_to_achieved():
+    sampler = CHERSampler(lambda_growth=1.0, stochastic=False)  # λ doubles every call
+    rb = _buffer(sampler, batch_size=64)
+    rb.extend(episodes(range(6)))
+    rb.sample()
+    sampler.learning_step = 10  # λ = 1024: proximity dominates
+    rb.sample()
+    stats = sampler.diagnostics()
+    assert stats["cher/lambda"] == 1024
+    assert stats["cher/proximity_selected"] < stats["cher/proximity_candidates"]
+
+
+def test_seeded_buffer_is_deterministic():
+    batches = []
+    for seed in (3, 3, 4):
+        rb = _buffer(CHERSampler(), seed=seed, batch_size=32)
+        rb.extend(episodes(range(5)))
+        batches.append(rb.sample())
+    for key in ("index", "her_goal", "her_mask"):
+        assert torch.equal(batches[0][key], batches[1][key])
+    assert not torch.equal(batches[0]["index"], batches[2]["index"])

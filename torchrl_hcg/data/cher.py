@@ -1,0 +1,304 @@
+"""Curriculum-guided Hindsight Experience Replay (Fang et al., 2019) as a HER-style TorchRL sampler.
+
+CHER draws more HER ``future`` transitions than it needs and keeps a subset that
+maximises a submodular trade-off between the diversity of the relabelled goals
+(facility location on their nearest-neighbour graph) and their proximity to what the
+agent achieved, the weight of proximity growing with the number of learning steps.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import torch
+from tensordict import NestedKey
+from torchrl.data.replay_buffers.storages import Storage
+
+from torchrl_hcg.data.her import HERSampler, _episode_shape, read_storage
+
+logger = logging.getLogger(__name__)
+
+
+def knn_similarity(goals: torch.Tensor, num_neighbours: int = 5) -> torch.Tensor:
+    r"""Dense ``[N, N]`` similarity of a k-nearest-neighbour graph of ``goals [N, G]``.
+
+    ``sim[i, j] = exp(−d_ij² / mean(d)²)`` when ``j`` is one of the ``num_neighbours``
+    nearest neighbours of ``i`` or ``i`` one of ``j``'s (the graph is symmetrised), 0
+    otherwise; ``mean(d)`` is the mean length of the kNN edges and ``sim[i, i] = 1``. When
+    every edge has length 0 (identical goals) the edges get similarity 1.
+
+    Examples:
+        >>> import torch
+        >>> sim = knn_similarity(torch.tensor([[0.0], [1.0], [10.0]]), num_neighbours=1)
+        >>> (sim > 0).int()
+        tensor([[1, 1, 0],
+                [1, 1, 1],
+                [0, 1, 1]], dtype=torch.int32)
+    """
+    if goals.ndim != 2:
+        raise ValueError(f"goals must have shape [N, G], got {tuple(goals.shape)}.")
+    if num_neighbours < 1:
+        raise ValueError(f"num_neighbours must be >= 1, got {num_neighbours}.")
+    n = goals.shape[0]
+    x = goals.to(torch.float32)
+    sim = torch.eye(n, dtype=torch.float32, device=goals.device)
+    k = min(num_neighbours, n - 1)
+    if k == 0:
+        return sim
+    dist = torch.cdist(x, x)
+    dist.fill_diagonal_(float("inf"))
+    d, idx = dist.topk(k, dim=1, largest=False)
+    scale = d.mean().pow(2).clamp_min(1e-12)
+    knn = torch.zeros_like(sim).scatter_(1, idx, torch.exp(-d.pow(2) / scale))
+    return torch.maximum(torch.maximum(knn, knn.T), sim)
+
+
+def facility_location(sim: torch.Tensor, gain_bias: torch.Tensor, subset: torch.Tensor) -> torch.Tensor:
+    """``F(S) = Σ_j max_{i∈S} sim[i, j] + Σ_{i∈S} gain_bias[i]`` (``F(∅) = 0``)."""
+    subset = torch.as_tensor(subset, dtype=torch.long)
+    if subset.numel() == 0:
+        return sim.new_zeros(())
+    return sim[subset].max(0).values.sum() + gain_bias[subset].sum()
+
+
+def greedy_select(
+    sim: torch.Tensor,
+    gain_bias: torch.Tensor,
+    k: int,
+    *,
+    stochastic: bool = False,
+    epsilon: float = 0.1,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    r"""Greedy maximisation of ``F(S) = Σ_j max_{i∈S} sim[i, j] + Σ_{i∈S} gain_bias[i]``, ``|S| = k``.
+
+    Each of the ``k`` steps adds the item of largest marginal gain
+    ``Δ(i | S) = Σ_j (sim[i, j] − c_j)⁺ + gain_bias[i]`` with ``c_j = max_{i∈S} sim[i, j]``
+    (vectorised over the candidates), even when the best gain is negative, so exactly
+    ``k`` distinct items are returned in the order they were picked. For ``gain_bias ≥ 0``
+    (or 0) ``F`` is monotone submodular and plain greedy is within ``1 − 1/e`` of the optimum.
+
+    ``stochastic=True`` is the lazier-than-lazy (stochastic) greedy of Mirzasoleiman et
+    al. (2015): each step evaluates only a random subset of
+    ``ceil(N / k · ln(1/epsilon))`` not-yet-selected items, drawn with ``generator``
+    (``1 − 1/e − epsilon`` in expectation for monotone ``F``); a subset at least as large
+    as what is left is the plain greedy step.
+
+    Args:
+        sim: ``[N, N]`` non-negative similarities, ``sim[i, j]``: how well ``i`` covers ``j``.
+        gain_bias: ``[N]`` modular term added per selected item.
+        k: number of items to select, ``1 <= k <= N``.
+
+    Keyword Args:
+        stochastic: lazier-than-lazy greedy instead of plain greedy.
+        epsilon: its accuracy parameter in ``(0, 1)``.
+        generator: random generator of the stochastic subsets.
+
+    Returns:
+        ``LongTensor [k]`` of selected indices.
+
+    Examples:
+        >>> import torch
+        >>> sim = torch.tensor([[1.0, 0.9, 0.0], [0.9, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        >>> greedy_select(sim, torch.zeros(3), 2)
+        tensor([0, 2])
+    """
+    if sim.ndim != 2 or sim.shape[0] != sim.shape[1]:
+        raise ValueError(f"sim must be a square [N, N] matrix, got shape {tuple(sim.shape)}.")
+    n = sim.shape[0]
+    if gain_bias.shape != (n,):
+        raise ValueError(f"gain_bias must have shape [{n}] (one per candidate), got {tuple(gain_bias.shape)}.")
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be in [1, N={n}], got {k}.")
+    if bool((sim < 0).any()):
+        raise ValueError("sim must be non-negative (facility location needs sim >= 0).")
+    if stochastic and not 0.0 < epsilon < 1.0:
+        raise ValueError(f"epsilon must be in (0, 1), got {epsilon}.")
+    sim = sim.to(torch.float32)
+    bias = gain_bias.to(device=sim.device, dtype=torch.float32)
+    cover = torch.zeros(n, dtype=torch.float32, device=sim.device)
+    available = torch.ones(n, dtype=torch.bool, device=sim.device)
+    subset_size = math.ceil(n / k * math.log(1.0 / epsilon)) if stochastic else n
+    chosen = torch.empty(k, dtype=torch.long, device=sim.device)
+    # random subset keys of every step, drawn at once (only used while subset_size < items left)
+    all_keys = torch.rand(k, n, generator=generator).to(sim.device) if subset_size < n else None
+    for step in range(k):
+        left = n - step
+        if subset_size >= left:
+            cand = available.nonzero().squeeze(-1)
+        else:
+            keys = all_keys[step].masked_fill(~available, 2.0)  # taken items: never among the smallest
+            cand = keys.topk(subset_size, largest=False).indices
+        gains = (sim[cand] - cover).clamp_min(0.0).sum(1) + bias[cand]
+        best = cand[gains.argmax()]
+        chosen[step] = best
+        available[best] = False
+        cover = torch.maximum(cover, sim[best])
+    return chosen
+
+
+class CHERSampler(HERSampler):
+    r"""CHER: HER ``future`` candidates filtered by a diversity/proximity curriculum.
+
+    For a batch of size ``B`` the sampler draws
+    ``N = ceil(B · num_candidates / num_selected)`` candidate transitions exactly as
+    :class:`~torchrl_hcg.data.HERSampler` (``(e, t)`` uniform, relabel mask with
+    probability ``1 − 1/(1 + replay_k)``, HER ``future`` goals), i.e. CHER's 128 → 64
+    (a 2:1 ratio: 512 candidates for a batch of 256), and keeps ``B`` of them by greedy
+    maximisation (:func:`greedy_select`) of
+
+    .. math::
+        F(S) = \sum_{j \le N} \max_{i \in S} \mathrm{sim}(g_i, g_j)
+               \;-\; \lambda \sum_{i \in S} \lVert g_i - ag_i \rVert,
+        \qquad \lambda = (1 + \text{lambda_growth})^{\text{learning_step}}
+
+    * ``g_i`` is the goal transition ``i`` is trained on: the HER goal where the mask is
+      set and the stored ``desired_goal`` where it is not, so un-relabelled candidates
+      compete in both terms with their original goal; the returned ``her_mask`` keeps
+      HER's meaning (unset: keep the stored goal).
+    * diversity: facility location on the symmetrised kNN graph of the candidates' goals
+      (:func:`knn_similarity`, ``sim = exp(−d²/mean(d)²)`` on ``num_neighbours`` edges).
+    * proximity: distance of ``g_i`` to the transition's achieved goal
+      ``proximity_achieved_goal_key`` (the pre-step ``achieved_goal``, baselines'
+      ``transitions['ag']``), entering with a minus sign: goals close to what was
+      achieved are preferred, more and more as ``λ`` grows (facts.md's description of
+      CHER's code: diversity − λ · proximity).
+    * ``learning_step`` counts this sampler's :meth:`sample` calls (one per gradient
+      step); the call with ``learning_step = s`` uses ``λ = (1 + lambda_growth)^s``.
+
+    By default the greedy is CHER's lazier-than-lazy (stochastic) greedy, drawn with the
+    buffer's generator; ``stochastic=False`` runs the plain greedy (``B`` vectorised
+    ``O(N²)`` steps).
+
+    Args:
+        replay_k: HER ratio (relabel probability ``1 − 1/(1 + replay_k)``).
+
+    Keyword Args:
+        num_candidates, num_selected: the candidate:selected ratio (CHER: 128, 64).
+        num_neighbours: k of the kNN graph.
+        lambda_growth: ``λ = (1 + lambda_growth)^learning_step`` (CHER: 1e-4).
+        stochastic, epsilon: lazier-than-lazy greedy and its accuracy.
+        achieved_goal_key: post-step achieved goals, source of the HER goals.
+        proximity_achieved_goal_key: achieved goal the proximity is measured to.
+        desired_goal_key: stored goal of un-relabelled candidates.
+        goal_key, mask_key: info keys, as for HER.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_hcg.data import make_episode_buffer
+        >>> sampler = CHERSampler()
+        >>> rb = make_episode_buffer(capacity=100, horizon=5, sampler=sampler, batch_size=8,
+        ...     generator=torch.Generator().manual_seed(0))
+        >>> ag = torch.rand(4, 5, 2)
+        >>> _ = rb.extend(TensorDict({"achieved_goal": ag, "desired_goal": torch.rand(4, 5, 2),
+        ...     "next": {"achieved_goal": ag}}, [4, 5]))
+        >>> batch = rb.sample()
+        >>> batch["her_goal"].shape, sampler.last_num_candidates, sampler.learning_step
+        (torch.Size([8, 2]), 16, 1)
+    """
+
+    def __init__(
+        self,
+        replay_k: float = 4.0,
+        *,
+        num_candidates: int = 128,
+        num_selected: int = 64,
+        num_neighbours: int = 5,
+        lambda_growth: float = 1e-4,
+        stochastic: bool = True,
+        epsilon: float = 0.1,
+        achieved_goal_key: NestedKey = ("next", "achieved_goal"),
+        proximity_achieved_goal_key: NestedKey = "achieved_goal",
+        desired_goal_key: NestedKey = "desired_goal",
+        goal_key: str = "her_goal",
+        mask_key: str = "her_mask",
+    ) -> None:
+        super().__init__("future", replay_k, achieved_goal_key=achieved_goal_key, goal_key=goal_key, mask_key=mask_key)
+        if num_selected < 1 or num_candidates < num_selected:
+            raise ValueError(
+                f"Expected 1 <= num_selected <= num_candidates, got num_selected={num_selected}, "
+                f"num_candidates={num_candidates}."
+            )
+        if num_neighbours < 1:
+            raise ValueError(f"num_neighbours must be >= 1, got {num_neighbours}.")
+        if lambda_growth < 0:
+            raise ValueError(f"lambda_growth must be >= 0, got {lambda_growth}.")
+        if stochastic and not 0.0 < epsilon < 1.0:
+            raise ValueError(f"epsilon must be in (0, 1), got {epsilon}.")
+        self.num_candidates = int(num_candidates)
+        self.num_selected = int(num_selected)
+        self.num_neighbours = int(num_neighbours)
+        self.lambda_growth = float(lambda_growth)
+        self.stochastic = bool(stochastic)
+        self.epsilon = float(epsilon)
+        self.proximity_achieved_goal_key = proximity_achieved_goal_key
+        self.desired_goal_key = desired_goal_key
+        self.learning_step = 0
+        self.last_num_candidates: int | None = None
+        self.last_lambda: float | None = None
+        self._last_stats: dict[str, float] = {}
+
+    @property
+    def current_lambda(self) -> float:
+        """``λ`` of the next :meth:`sample` call: ``(1 + lambda_growth)^learning_step``."""
+        return (1.0 + self.lambda_growth) ** self.learning_step
+
+    def candidates_for(self, batch_size: int) -> int:
+        """``ceil(batch_size · num_candidates / num_selected)``."""
+        return math.ceil(batch_size * self.num_candidates / self.num_selected)
+
+    def sample(self, storage: Storage, batch_size: int) -> tuple[tuple[torch.Tensor, torch.Tensor], dict]:
+        num_episodes, horizon = _episode_shape(storage)
+        n = self.candidates_for(batch_size)
+        ep, t = self.draw_transitions(num_episodes, horizon, n)
+        mask = self.draw_mask(n)
+        her_goals = self.hindsight_goals(storage, ep, t, num_episodes, horizon)
+        desired = read_storage(storage, self.desired_goal_key, (ep, t))
+        goals = torch.where(mask.unsqueeze(-1), her_goals, desired.to(her_goals.dtype))
+        achieved = read_storage(storage, self.proximity_achieved_goal_key, (ep, t))
+        proximity = (goals.float() - achieved.float()).norm(dim=-1)
+        lam = self.current_lambda
+        sim = knn_similarity(goals, self.num_neighbours)
+        sel = greedy_select(
+            sim, -lam * proximity, batch_size, stochastic=self.stochastic, epsilon=self.epsilon,
+            generator=self._generator(),
+        ).to(ep.device)
+        self.learning_step += 1
+        self.last_num_candidates = n
+        self.last_lambda = lam
+        self._last_stats = {
+            "cher/lambda": lam,
+            "cher/proximity_selected": float(proximity[sel].mean()),
+            "cher/proximity_candidates": float(proximity.mean()),
+        }
+        info = {self.goal_key: her_goals[sel], self.mask_key: mask[sel]}
+        self.last_draw = dict(info)
+        return (ep[sel], t[sel]), info
+
+    def diagnostics(self) -> dict[str, float]:
+        """λ and the mean proximity of the last selection and of its candidates."""
+        return dict(self._last_stats)
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            **super().state_dict(),
+            "learning_step": self.learning_step,
+            "lambda_growth": self.lambda_growth,
+            "num_candidates": self.num_candidates,
+            "num_selected": self.num_selected,
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        super().load_state_dict(state_dict)
+        self.learning_step = int(state_dict.get("learning_step", 0))
+        self.lambda_growth = float(state_dict.get("lambda_growth", self.lambda_growth))
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(replay_k={self.replay_k}, num_candidates={self.num_candidates}, "
+            f"num_selected={self.num_selected}, num_neighbours={self.num_neighbours}, "
+            f"learning_step={self.learning_step}, stochastic={self.stochastic})"
+        )
