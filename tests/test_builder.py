@@ -55,3 +55,22 @@ def test_hand_task_runs_through_the_same_code(kind):
     assert trainer.loss.gamma == pytest.approx(0.99)  # 1 - 1/T
     if kind == "hcg":
         assert trainer.hooks[0].index.num_points > 0  # relative goals of 7-d (position + quaternion) goals
+
+
+@pytest.mark.parametrize("kind", ["ebp", "cher"])
+def test_baseline_kinds_build_and_train(kind):
+    from torchrl_hcg.data import CHERSampler, EBPSampler
+    from torchrl_hcg.trainers import build_trainer
+
+    cfg = {"env": {"name": "FetchPush-v4"}, "replay": {"kind": kind, "size": 5000}, "model": {"hidden": [16, 16]},
+           "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 2, "batch_size": 16, "test_episodes": 1}}
+    trainer = build_trainer(cfg)
+    assert isinstance(trainer.replay_buffer.sampler, {"ebp": EBPSampler, "cher": CHERSampler}[kind])
+    assert trainer.train()[-1]["grad_steps"] == 4
+
+
+def test_ebp_on_a_task_without_energy_names_the_field():
+    with pytest.raises(ValueError, match=r"replay\.kind='ebp' with env\.name='PointMassGoal-v0'"):
+        from torchrl_hcg.trainers import build_trainer
+
+        build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "ebp", "size": 1000}})

@@ -90,7 +90,7 @@ def test_knn_similarity():
     assert torch.equal(knn_similarity(torch.zeros(3, 2)), torch.ones(3, 3))  # identical goals
 
 
-def test_lambda_schedule_counts_sample_calls():
+def test_lambda_schedule_counts_sample_calls(tmp_path):
     sampler = CHERSampler()
     rb = _buffer(sampler, batch_size=16)
     rb.extend(episodes(range(4)))
@@ -105,6 +105,10 @@ def test_lambda_schedule_counts_sample_calls():
     restored = CHERSampler()
     restored.load_state_dict(sampler.state_dict())
     assert restored.learning_step == 20_000
+    sampler.dumps(tmp_path / "s")
+    from_disk = CHERSampler()
+    from_disk.loads(tmp_path / "s")
+    assert from_disk.learning_step == 20_000 and from_disk.current_lambda == pytest.approx(sampler.current_lambda)
 
 
 @pytest.mark.parametrize("stochastic", [True, False])

@@ -11,7 +11,7 @@ env:
   kwargs: {}          # passed to make_goal_env (gym.make kwargs, or PointMassGoalEnv options)
 
 replay:
-  kind: hcg           # hcg | her (vanilla HER, everything else equal)
+  kind: hcg           # hcg | her | ebp | cher (everything else equal)
   strategy: future    # future | final | episode | random
   replay_k: 4         # relabel probability 1 - 1/(1+k) = 0.8
   size: 1000000       # transitions (rounded down to whole episodes)
@@ -58,6 +58,19 @@ hcg:
   candidate_factor: 4     # FAISS candidates per neighbour, reranked by Eq. 3
   flat_max_size: 4096     # flat FAISS index up to this many points, IVF above
   ivf_nprobe: 2
+
+# HER with Energy-Based Prioritization (replay.kind=ebp; Fetch object and Hand tasks)
+ebp:
+  clip_energy: 0.5
+  temperature: 1.0        # episodes drawn with p ~ E^(1/(temperature + 0.01))
+
+# Curriculum-guided HER (replay.kind=cher); defaults follow the CHER code (128 -> 64)
+cher:
+  num_candidates: 128
+  num_selected: 64
+  num_neighbours: 5       # k of the goals' nearest-neighbour graph
+  lambda_growth: 1.0e-4   # lambda = (1 + growth)^learning_step
+  stochastic: true        # lazier-than-lazy greedy
 
 trainer:
   epochs: 50

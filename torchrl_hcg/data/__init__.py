@@ -10,3 +10,7 @@ from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
 from torchrl_hcg.data.hcg_sampler import HCGSampler
 
 __all__ += ["ClusterSkewedGMM", "HCGSampler", "NeighbourIndex", "RelativeGoal", "ReplayNeighbourIndex"]
+from torchrl_hcg.data.ebp import EBPSampler, trajectory_energy
+from torchrl_hcg.data.cher import CHERSampler, greedy_select
+
+__all__ += ["CHERSampler", "EBPSampler", "greedy_select", "trajectory_energy"]

@@ -23,7 +23,7 @@ from torchrl_hcg.data import (
     ReplayNeighbourIndex,
     make_episode_buffer,
 )
-from torchrl_hcg.envs import GOAL_TASKS, horizon as env_horizon, make_goal_env, make_reward_fn
+from torchrl_hcg.envs import GOAL_TASKS, horizon as env_horizon, make_goal_env, make_reward_fn, task_family
 from torchrl_hcg.modules import GOAL_INPUTS, GaussianEpsilonExploration, make_goal_actor_critic
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
 from torchrl_hcg.objectives.hcg import HCGDDPGLoss
@@ -277,12 +277,7 @@ def _her(cfg: Any, ctx: dict) -> dict:
         strategy=_get(cfg, "replay.strategy", "future"),
         replay_k=float(_get(cfg, "replay.replay_k", 4)),
     )
-    return {
-        "sampler": sampler,
-        "transform": Compose(HERRelabel(ctx["reward_fn"], sampler=sampler), RelativeGoal()),
-        "loss": _ddpg_loss(cfg, ctx),
-        "hooks": [],
-    }
+    return _her_parts(cfg, ctx, sampler)
 
 
 @register_replay_kind("hcg")
@@ -343,3 +338,50 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         "loss": loss,
         "hooks": [hook],
     }
+
+
+def _her_parts(cfg: Any, ctx: dict, sampler: HERSampler) -> dict:
+    return {
+        "sampler": sampler,
+        "transform": Compose(HERRelabel(ctx["reward_fn"], sampler=sampler), RelativeGoal()),
+        "loss": _ddpg_loss(cfg, ctx),
+        "hooks": [],
+    }
+
+
+@register_replay_kind("ebp")
+def _ebp(cfg: Any, ctx: dict) -> dict:
+    """HER with Energy-Based Prioritization (Zhao & Tresp, 2018): episodes drawn by
+    trajectory energy, then HER future relabelling."""
+    from torchrl_hcg.data.ebp import EBPSampler
+
+    name = _get(cfg, "env.name")
+    # FetchReach's achieved goal is the gripper, not an object: EBP defines no energy there
+    family = "fetch_reach" if str(name).startswith("FetchReach") else task_family(name)
+    try:
+        sampler = EBPSampler(
+            family,
+            clip_energy=_get(cfg, "ebp.clip_energy", 0.5),
+            temperature=float(_get(cfg, "ebp.temperature", 1.0)),
+            replay_k=float(_get(cfg, "replay.replay_k", 4)),
+        )
+    except ValueError as err:
+        raise ValueError(f"Config field replay.kind='ebp' with env.name={name!r}: {err}") from err
+    return _her_parts(cfg, ctx, sampler)
+
+
+@register_replay_kind("cher")
+def _cher(cfg: Any, ctx: dict) -> dict:
+    """Curriculum-guided HER (Fang et al., 2019): candidates with future goals, a subset
+    kept by greedy diversity minus lambda * proximity."""
+    from torchrl_hcg.data.cher import CHERSampler
+
+    sampler = CHERSampler(
+        replay_k=float(_get(cfg, "replay.replay_k", 4)),
+        num_candidates=int(_get(cfg, "cher.num_candidates", 128)),
+        num_selected=int(_get(cfg, "cher.num_selected", 64)),
+        num_neighbours=int(_get(cfg, "cher.num_neighbours", 5)),
+        lambda_growth=float(_get(cfg, "cher.lambda_growth", 1e-4)),
+        stochastic=bool(_get(cfg, "cher.stochastic", True)),
+    )
+    return _her_parts(cfg, ctx, sampler)
