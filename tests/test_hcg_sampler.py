@@ -136,3 +136,14 @@ def test_seeded_and_checkpointed_sampler_is_deterministic(tmp_path):
     assert torch.equal(s3.curriculum.log_prob(probe), s1.curriculum.log_prob(probe))
     assert torch.equal(rb3.sample()["her_goal"], rb1.sample()["her_goal"])
     assert s3.diagnostics() == s1.diagnostics()
+
+
+def test_fast_component_densities_match_torch_distributions():
+    rb, sampler, index = _stock_buffer(alpha=-0.5)
+    rb.sample(1024)
+    _fit(sampler, index)
+    x = torch.randn(50, 2) * 0.5 + 0.5
+    sampler.weighting = "density"
+    torch.testing.assert_close(sampler.log_weights(x), sampler.curriculum.log_prob(x), atol=1e-4, rtol=1e-4)
+    comp = sampler.curriculum.distribution.component_distribution.log_prob(x.unsqueeze(-2))
+    torch.testing.assert_close(sampler._component_log_probs(x), comp, atol=1e-4, rtol=1e-4)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -122,6 +123,21 @@ class HCGSampler(HERSampler):
         choice = torch.multinomial(weights, 1, generator=self._generator()).squeeze(-1)
         return cand[torch.arange(B), choice]
 
+    def _component_log_probs(self, x: torch.Tensor) -> torch.Tensor:
+        """``log N_k(x)`` for every component, ``[N, K]``: Mahalanobis terms from cached
+        Cholesky factors (one triangular solve per update of the curriculum, not per call)."""
+        c = self.curriculum
+        if getattr(self, "_chol_version", None) != c.num_updates:
+            cov = c.covariance_matrix.double()
+            chol = torch.linalg.cholesky(cov)
+            self._inv_chol = torch.linalg.inv(chol).float()  # [K, G, G], L^-1
+            self._log_norm = (-torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1) - 0.5 * cov.shape[-1] * math.log(2 * math.pi)).float()
+            self._loc = c.loc.float()
+            self._chol_version = c.num_updates
+        diff = x.unsqueeze(-2) - self._loc  # [N, K, G]
+        z = torch.einsum("kij,nkj->nki", self._inv_chol, diff)
+        return self._log_norm - 0.5 * z.square().sum(-1)
+
     def log_weights(self, goal_features: torch.Tensor) -> torch.Tensor:
         """Log SIR weights of candidate goal features.
 
@@ -130,11 +146,10 @@ class HCGSampler(HERSampler):
         far (the proposal): resampling then moves the drawn goals toward ``p_{i+1}``.
         ``"density"``: ``log p_{i+1}(g̃)``, which also sharpens toward the GMM's modes.
         """
-        if self.weighting == "density":
-            return self.curriculum.log_prob(goal_features)
-        comp = self.curriculum.distribution.component_distribution
-        lp = comp.log_prob(goal_features.unsqueeze(-2))  # [N, K]
+        lp = self._component_log_probs(goal_features.float())  # [N, K]
         log_target = torch.logsumexp(lp + self.curriculum.cluster_weights.clamp_min(1e-30).log(), -1)
+        if self.weighting == "density":
+            return log_target
         log_prop = torch.logsumexp(lp + self.curriculum.p_he.clamp_min(1e-30).log(), -1)
         return log_target - log_prop
 

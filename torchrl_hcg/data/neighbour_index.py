@@ -359,6 +359,7 @@ class NeighbourIndex:
         *,
         exclude: Tensor | None = None,
         return_cluster: bool = False,
+        gather: bool = True,
     ) -> TensorDict | tuple[TensorDict, Tensor]:
         """Up to ``n`` neighbours of each query with Eq. 3 distance ``< radius``.
 
@@ -369,6 +370,8 @@ class NeighbourIndex:
                 never returned for that query (e.g. the query's own row). ``-1``
                 excludes nothing.
             return_cluster: also return the nearest cluster of each query.
+            gather: False returns only ``index``, ``distance`` and ``mask`` (callers that
+                look neighbours up by index skip gathering their inputs and payload).
 
         Returns:
             A TensorDict with ``batch_size [B, n]``, sorted by increasing distance:
@@ -400,7 +403,10 @@ class NeighbourIndex:
             cand = torch.from_numpy(cand.astype(np.int64))
             dist = self._rerank_distances(q_states, q_goals, cand, exclude)
             idx, dist = self._select(cand, dist)
-        td = self._make_output(idx, dist, q_states.shape[-1], q_goals.shape[-1], device)
+        if gather:
+            td = self._make_output(idx, dist, q_states.shape[-1], q_goals.shape[-1], device)
+        else:
+            td = TensorDict({"index": idx, "distance": dist, "mask": idx >= 0}, batch_size=[b, k_n], device=device)
         if return_cluster:
             return td, self.assign(states, rel_goals)
         return td

@@ -146,11 +146,12 @@ class ReplayNeighbourIndex:
         logger.debug("HCG index rebuilt: %d points, %d clusters, %.2fs", m, self.index.num_clusters, self.last_build_s)
 
     # ------------------------------------------------------------------ queries
-    def query(self, td: TensorDictBase, *, exclude: torch.Tensor | None = None) -> TensorDict:
+    def query(self, td: TensorDictBase, *, exclude: torch.Tensor | None = None, gather: bool = True) -> TensorDict:
         """Neighbours ``[B, n]`` of the augmented states in ``td`` (raw keys ``observation``,
-        ``desired_goal``, ``achieved_goal``)."""
+        ``desired_goal``, ``achieved_goal``); ``gather=False`` returns only their ``index``,
+        ``distance`` and ``mask``."""
         s, g = self.features(td.get("observation"), td.get("desired_goal"), td.get("achieved_goal"))
-        return self.index.query(s, g, exclude=exclude)
+        return self.index.query(s, g, exclude=exclude, gather=gather)
 
     def assign(self, td: TensorDictBase) -> torch.Tensor:
         """Nearest k-means cluster of each augmented state in ``td`` (``-1`` if the index is empty)."""

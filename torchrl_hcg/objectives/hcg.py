@@ -145,7 +145,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
         zero = torch.zeros(())
         if self.index.is_empty:
             return q_policy, {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
-        nb = self.index.query(nxt)
+        nb = self.index.query(nxt, gather=False)
         mask, ids, dist = nb["mask"], nb["index"], nb["distance"]
         q_nb_pi = torch.zeros(mask.shape)
         q_nb_a = torch.zeros(mask.shape)
@@ -173,7 +173,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
         """``F > ε2`` (Eq. 4) of augmented states ``points`` with their indexed neighbours;
         points without neighbours are not valid (their visitation is unexplored)."""
         q_self, _ = self.target_values(points)
-        nb = self.index.query(points, exclude=exclude)
+        nb = self.index.query(points, exclude=exclude, gather=False)
         mask = nb["mask"]
         q_nb = torch.zeros(mask.shape)
         if mask.any():
