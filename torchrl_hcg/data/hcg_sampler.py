@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_hcg.data.curriculum import ClusterSkewedGMM
-from torchrl_hcg.data.her import HERSampler, read_storage
+from torchrl_hcg.data.her import HERSampler, _episode_shape, read_storage
 from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
 
 logger = logging.getLogger(__name__)
@@ -94,8 +94,6 @@ class HCGSampler(HERSampler):
 
     # ------------------------------------------------------------------ drawing
     def sample(self, storage, batch_size):
-        from torchrl_hcg.data.her import _episode_shape
-
         num_episodes, horizon = _episode_shape(storage)
         ep, t = self.draw_transitions(num_episodes, horizon, batch_size)
         mask = self.draw_mask(batch_size)
