@@ -65,3 +65,26 @@ def test_checkpoint_round_trip(tmp_path):
     assert torch.equal(rb0.sample(32)["index"], rb1.sample(32)["index"])
     resumed.train()
     assert resumed.counters.epoch == 2 and resumed.counters.env_steps == 2 * trainer.counters.env_steps
+
+
+def test_worker_policies_receive_new_weights_every_cycle():
+    trainer = build_trainer(_cfg(epochs=1, cycles_per_epoch=3, updates_per_cycle=1, test_episodes=1))
+    calls = []
+    original = trainer.collector.update_policy_weights_
+    trainer.collector.update_policy_weights_ = lambda *a, **k: (calls.append(1), original(*a, **k))
+    trainer.train()
+    assert len(calls) == 3
+
+
+def test_two_env_worker_processes():
+    cfg = _cfg(epochs=1, cycles_per_epoch=2, updates_per_cycle=2, test_episodes=1)
+    cfg["env"]["num_workers"] = 2
+    trainer = build_trainer(cfg)
+    try:
+        trainer.train()
+        st = trainer.replay_buffer.storage
+        assert st.shape[0] == 4  # 2 cycles × 2 episodes, one per worker
+        assert bool((st._storage["step_count"][:4, 0] == 0).all())  # every row starts an episode
+        assert bool(st._storage["next", "done"][:4, -1].all())
+    finally:
+        trainer.collector.shutdown()

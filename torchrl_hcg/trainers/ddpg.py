@@ -212,6 +212,13 @@ class GoalDDPGTrainer:
             self._last_losses = {k: v / n for k, v in sums.items()}
         return self._last_losses
 
+    def sync_policy(self) -> None:
+        """Sends the new weights and normaliser statistics to the collector's workers
+        (a no-op for an in-process collector, which uses the trainer's policy object)."""
+        update = getattr(self.collector, "update_policy_weights_", None)
+        if update is not None:
+            update()
+
     @torch.no_grad()
     def evaluate(self) -> dict[str, float]:
         """Deterministic episodes on ``eval_env``; success is read at the last step."""
@@ -235,6 +242,7 @@ class GoalDDPGTrainer:
                 self.collect()
                 tu = time.perf_counter()
                 self.update()
+                self.sync_policy()
                 te = time.perf_counter()
                 for hook in self.hooks:
                     if hasattr(hook, "after_cycle"):
