@@ -21,8 +21,9 @@ def main() -> None:
     ap.add_argument("out")
     ap.add_argument("--max-steps", type=float, default=None)
     ap.add_argument("--budgets", type=float, nargs="*", default=[25_000, 50_000, 100_000, 200_000])
+    ap.add_argument("--tasks", nargs="*", default=None, help="only these tasks")
     args = ap.parse_args()
-    runs = load_runs(args.root)
+    runs = {k: v for k, v in load_runs(args.root).items() if args.tasks is None or k[0] in args.tasks}
     if not runs:
         raise SystemExit(f"no runs found under {args.root} (expected <task>/<method>/<seed>/metrics.jsonl)")
     plot_curves(runs, args.out, max_x=args.max_steps)

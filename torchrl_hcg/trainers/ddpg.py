@@ -188,7 +188,8 @@ class GoalDDPGTrainer:
         for hook in self.hooks:
             if hasattr(hook, "before_update"):
                 hook.before_update(self)
-        sums: dict[str, float] = {}
+        outs: list[TensorDictBase] = []
+        masks: list[torch.Tensor] = []
         n = self.config.updates_per_cycle
         for _ in range(n):
             batch = self.replay_buffer.sample(self.config.batch_size)
@@ -201,15 +202,17 @@ class GoalDDPGTrainer:
             self.critic_optim.step()
             self.actor_optim.step()
             self.counters.grad_steps += 1
-            for k, v in out.items():
-                if v.numel() == 1:
-                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+            outs.append(out.detach())
             mask = batch.get(self.norm_sampler.mask_key, None)
             if mask is not None:
-                sums["relabel_fraction"] = sums.get("relabel_fraction", 0.0) + mask.float().mean().item()
+                masks.append(mask)
         if n:
             self.target_updater.step()
-            self._last_losses = {k: v / n for k, v in sums.items()}
+            # one conversion per cycle, not one per metric and step
+            means = {k: torch.stack([o[k] for o in outs]).float().nanmean().item() for k, v in outs[0].items() if v.numel() == 1}
+            if masks:
+                means["relabel_fraction"] = torch.cat(masks).float().mean().item()
+            self._last_losses = means
         return self._last_losses
 
     def sync_policy(self) -> None:
