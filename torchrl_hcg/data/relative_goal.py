@@ -1,7 +1,6 @@
 """The relative goal g̃ = g - g_s of Section 3.1, as a TorchRL transform."""
 from __future__ import annotations
 
-import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.envs.transforms import Transform
 
