@@ -81,20 +81,18 @@ class NeighbourIndex:
         candidate_factor: FAISS returns ``candidate_factor * num_neighbours``
             embedded-L2 candidates per query, reranked by the exact Eq. 3 distance.
             Default ``4``: the embedded order differs from the Eq. 3 order by at most a
-            factor ``sqrt(2)``; on random-walk (trajectory-like) 28-d data, 4
-            candidates per neighbour gave recall@8 of 0.998 against :meth:`exact_query`
-            (``benchmarks/hcg_overhead.py`` measures it on every run).
+            factor ``sqrt(2)``; ``benchmarks/hcg_overhead.py`` measures the resulting
+            recall@n against :meth:`exact_query` on every run (0.96 to 1.0 on its
+            trajectory-like FetchPush-sized data).
         flat_max_size: up to this many points an exact ``IndexFlatL2`` is used; above
-            it an ``IndexIVFFlat``. Default ``4096``: a flat search costs
-            O(M) per query and FAISS's flat kernel ran at about 10 GFLOP/s here, so
-            above a few thousand points IVF is faster.
+            it an ``IndexIVFFlat``. Default ``4096``: a flat search costs O(M) per query,
+            so above a few thousand points IVF is faster.
         ivf_nlist: number of IVF lists. ``None`` (default) uses ``round(sqrt(M))``,
-            clamped so that every list has at least 39 training points: about 316
-            lists at M = 100k, cheap to train at every rebuild (about 0.3-0.5 s).
-        ivf_nprobe: number of IVF lists visited per query. Default ``2``: on
-            random-walk 28-d data at M = 100k it gave recall@8 of 0.998 at about 6 ms
-            per 256-query batch on a loaded 2-core machine (nprobe 32 with
-            ``4 sqrt(M)`` lists: recall 1.0 at about 21 ms).
+            clamped so that every list has at least 39 training points (about 316 lists
+            at M = 100k; the rebuild, k-means included, took about 1 s in the benchmark).
+        ivf_nprobe: number of IVF lists visited per query. Default ``2``, the cheapest
+            setting that kept recall@8 above 0.9 in ``benchmarks/hcg_overhead.py``
+            (12 ms per batch of 256 at M = 100k there, of which FAISS is about half).
         kmeans_niter: K-means iterations. Default ``20``.
         max_train_points: K-means and IVF training use a random subsample of at most
             this many points. Default ``100_000``.
