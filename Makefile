@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --doctest-modules torchrl_hcg tests
 
 # A few minutes of DDPG+HER on FetchReach-v4 (reaches ~1.0 success within its first epoch).
 demo: $(STAMP)
