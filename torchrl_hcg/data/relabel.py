@@ -4,7 +4,7 @@ from __future__ import annotations
 from typing import Callable
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.envs.transforms import Transform
 
 from torchrl_hcg.data.her import HERSampler
@@ -73,7 +73,7 @@ class HERRelabel(Transform):
         self.reward_fn = reward_fn
         self.sampler = sampler
         self.desired_goal_key = desired_goal_key
-        self.next_desired_goal_key = ("next", desired_goal_key) if isinstance(desired_goal_key, str) else ("next", *desired_goal_key)
+        self.next_desired_goal_key = unravel_key(("next", desired_goal_key))
         self.achieved_goal_key = achieved_goal_key
         self.reward_key = reward_key
         self.done_key = done_key

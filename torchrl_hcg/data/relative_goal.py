@@ -1,12 +1,12 @@
 """The relative goal g̃ = g - g_s of Section 3.1, as a TorchRL transform."""
 from __future__ import annotations
 
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.envs.transforms import Transform
 
 
 def _next(key: NestedKey) -> tuple:
-    return ("next", key) if isinstance(key, str) else ("next", *key)
+    return unravel_key(("next", key))
 
 
 class RelativeGoal(Transform):

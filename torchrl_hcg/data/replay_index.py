@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
-from torchrl_hcg.data.her import _episode_shape, read_storage
+from torchrl_hcg.data.her import HERSampler, _episode_shape, read_storage
 from torchrl_hcg.data.neighbour_index import NeighbourIndex
 from torchrl_hcg.modules.models import GoalNormalizer
 
@@ -128,15 +128,15 @@ class ReplayNeighbourIndex:
         if n_eps < self.min_episodes:
             return
         m = min(self.max_points, n_eps * T * 2)
-        g = self.generator
-        ep = (torch.rand(m, generator=g) * n_eps).long().clamp_max(n_eps - 1)
-        t = (torch.rand(m, generator=g) * T).long().clamp_max(T - 1)
+        # the same uniform transitions and HER-future goal times as the replay sampler
+        draws = HERSampler("future", achieved_goal_key=self.achieved_goal_key)
+        draws._rng = self.generator
+        ep, t = draws.draw_transitions(n_eps, T, m)
         idx = (ep, t)
         data = TensorDict({k: read_storage(storage, k, idx) for k in PAYLOAD_KEYS}, [m])
         n_her = int(round(m * self.hindsight_fraction))
         if n_her:
-            offset = (torch.rand(n_her, generator=g) * (T - t[:n_her])).long()
-            goals = read_storage(storage, self.achieved_goal_key, (ep[:n_her], t[:n_her] + offset))
+            goals = read_storage(storage, self.achieved_goal_key, draws.draw_goal_times(ep[:n_her], t[:n_her], n_eps, T))
             data["desired_goal"][:n_her] = goals
         data.set("goal_feature", self.goal_feature(data["desired_goal"], data["achieved_goal"]))
         s, gf = self.features(data["observation"], data["desired_goal"], data["achieved_goal"])
