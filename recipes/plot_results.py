@@ -1,44 +1,76 @@
-"""Figure 2 (median success rate vs env steps, one-std band) from a folder of runs.
+"""Figure 2 (median success rate vs env steps, one-std band) and Figure 3 (ablations) from
+a folder of runs, plus the table of success at fixed budgets.
 
     python recipes/plot_results.py runs/results docs/fig2_success.png [--max-steps 100000]
+    python recipes/plot_results.py runs/ablation docs/fig2_pointmass.png \\
+        --ablation hcg.lipschitz hcg.num_clusters --ablation-out docs/fig3_ablation.png
 
 Runs are read from ``ROOT/<task>/<method>/<seed>/metrics.jsonl`` (the layout the recipe
-writes with ``logger.run_dir=ROOT/<task>/<method>/seed<k>``). Prints the table of median
-success at each step budget and the area under the median curve.
+writes with ``logger.run_dir=ROOT/<task>/<method>/seed<k>``; ablation variants are the
+``<method>,<key>=<value>`` folders ``recipes/run_grid.py --vary`` writes). The figures are
+also logged to an offline wandb run in ``ROOT/figures`` (``--wandb disabled`` to skip).
+Prints the table of median success at each step budget and the area under the median curve.
 """
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
-from torchrl_hcg.utils.plotting import curve_stats, load_runs, plot_curves
+from torchrl_hcg.utils.plotting import curve_stats, load_runs, log_figures, plot_ablation, plot_curves
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("root")
-    ap.add_argument("out")
-    ap.add_argument("--max-steps", type=float, default=None)
-    ap.add_argument("--budgets", type=float, nargs="*", default=[25_000, 50_000, 100_000, 200_000])
-    ap.add_argument("--tasks", nargs="*", default=None, help="only these tasks")
-    args = ap.parse_args()
-    runs = {k: v for k, v in load_runs(args.root).items() if args.tasks is None or k[0] in args.tasks}
-    if not runs:
-        raise SystemExit(f"no runs found under {args.root} (expected <task>/<method>/<seed>/metrics.jsonl)")
-    plot_curves(runs, args.out, max_x=args.max_steps)
-    print(f"wrote {args.out}")
-    print("| task | method | seeds | " + " | ".join(f"{int(b/1000)}k" for b in args.budgets) + " | AUC (mean success) |")
-    print("|---|---|---|" + "---|" * len(args.budgets) + "---|")
+def table(runs, budgets, max_steps=None) -> list[str]:
+    lines = ["| task | method | seeds | " + " | ".join(f"{b / 1000:g}k" for b in budgets) + " | AUC (mean success) |",
+             "|---|---|---|" + "---|" * len(budgets) + "---|"]
     for (task, method), seeds in sorted(runs.items()):
-        xs, med, std, table = curve_stats(seeds, max_x=args.max_steps)
+        xs, med, std, _ = curve_stats(seeds, max_x=max_steps)
         cells = []
-        for b in args.budgets:
+        for b in budgets:
             hit = np.nonzero(xs == b)[0]
             cells.append(f"{med[hit[0]]:.2f} ± {std[hit[0]]:.2f}" if len(hit) else "–")
         auc = float(np.mean(med)) if len(med) else float("nan")
-        print(f"| {task} | {method} | {len(seeds)} | " + " | ".join(cells) + f" | {auc:.3f} (to {int(xs[-1]) if len(xs) else 0} steps) |")
+        lines.append(f"| {task} | {method} | {len(seeds)} | " + " | ".join(cells)
+                     + f" | {auc:.3f} (to {int(xs[-1]) if len(xs) else 0} steps) |")
+    return lines
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("root")
+    ap.add_argument("out", help="Figure 2 PNG")
+    ap.add_argument("--max-steps", type=float, default=None)
+    ap.add_argument("--budgets", type=float, nargs="*", default=[25_000, 50_000, 100_000, 200_000])
+    ap.add_argument("--tasks", nargs="*", default=None, help="only these tasks")
+    ap.add_argument("--methods", nargs="*", default=None, help="Figure 2 methods (default: all but ablation variants)")
+    ap.add_argument("--ablation", nargs="*", default=[], help="keys of Figure 3, e.g. hcg.lipschitz hcg.num_clusters")
+    ap.add_argument("--ablation-out", default=None, help="Figure 3 PNG (default: OUT with _ablation)")
+    ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"])
+    args = ap.parse_args(argv)
+    runs = {k: v for k, v in load_runs(args.root).items()
+            if (args.tasks is None or k[0] in args.tasks)
+            and (k[1] in args.methods if args.methods else "," not in k[1])}
+    if not runs:
+        raise SystemExit(f"no runs found under {args.root} (expected <task>/<method>/<seed>/metrics.jsonl)")
+    figures = {"figure2_success": plot_curves(runs, args.out, max_x=args.max_steps)}
+    print(f"wrote {args.out}")
+    print("\n".join(table(runs, args.budgets, args.max_steps)))
+    if args.ablation:
+        out = Path(args.ablation_out or Path(args.out).with_name(Path(args.out).stem + "_ablation.png"))
+        try:
+            figures["figure3_ablation"] = plot_ablation(args.root, args.ablation, out, max_x=args.max_steps)
+        except ValueError as err:
+            raise SystemExit(str(err))
+        print(f"wrote {out}")
+        for key in args.ablation:
+            variants = {k: v for k, v in load_runs(args.root).items() if k[1].startswith(f"hcg,{key}=")}
+            print("\n".join(table(variants, args.budgets, args.max_steps)[2:]))
+    if args.wandb != "disabled":
+        d = log_figures(Path(args.root) / "figures", figures, wandb_mode=args.wandb)
+        print(f"figures logged to wandb ({args.wandb}) in {d}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -2,11 +2,16 @@
 
     python recipes/run_grid.py --root runs/grid --tasks FetchPush-v4 FetchSlide-v4 \\
         --methods her hcg --seeds 0 1 2 --jobs 2 -- trainer.epochs=20
+    python recipes/run_grid.py --root runs/ablation --tasks PointMassGoal-v0 --methods her hcg \
+        --vary hcg.lipschitz=0.5,2,20 hcg.num_clusters=16,256 -- trainer.epochs=12
 
 Each run lands in ROOT/<task>/<method>/seed<k> (metrics.csv, metrics.jsonl, config.yaml,
 checkpoint/). Run the same command again after an interruption: finished runs are
 skipped and interrupted ones resume from their last checkpoint. Everything after ``--``
 is passed to every run as hydra overrides. ``--jobs`` defaults to the number of cores.
+``--vary KEY=V1,V2`` adds one-at-a-time ablation runs (Figure 3) in
+ROOT/<task>/<method>,KEY=V/seed<k>. At the end the script writes Figure 2 (and Figure 3 with
+``--vary``) into ROOT and logs them to an offline wandb run in ROOT/figures.
 """
 from __future__ import annotations
 
@@ -15,8 +20,8 @@ import logging
 import os
 from pathlib import Path
 
-from torchrl_hcg.utils.grid import plan_grid, run_grid
-from torchrl_hcg.utils.plotting import load_runs, plot_curves
+from torchrl_hcg.utils.grid import parse_vary, plan_grid, run_grid
+from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
 
 RECIPE = Path(__file__).resolve().parent / "ddpg_hcg.py"
 
@@ -28,19 +33,35 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="+", default=["her", "hcg"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--vary", nargs="*", default=[], metavar="KEY=V1,V2", help="one-at-a-time ablation values")
     ap.add_argument("--no-plot", action="store_true")
+    ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
+                    help="where the grid's figures are logged (each run logs its own metrics)")
     ap.add_argument("overrides", nargs="*", help="hydra overrides for every run (after --)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    runs = plan_grid(args.root, args.tasks, args.methods, args.seeds)
+    try:
+        vary = parse_vary(args.vary)
+    except ValueError as err:
+        ap.error(str(err))
+    runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary)
+    logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
+                 len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))
     result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs)
     logging.info("grid: %d done, %d skipped (already finished), %d failed",
                  len(result["ok"]), len(result["skipped"]), len(result["failed"]))
     if not args.no_plot:
-        curves = load_runs(args.root)
+        curves = {k: v for k, v in load_runs(args.root).items() if "," not in k[1]}
         if curves:
-            out = plot_curves(curves, Path(args.root) / "figure2_success.png")
-            logging.info("figure: %s", out)
+            figures = {"figure2_success": plot_curves(curves, Path(args.root) / "figure2_success.png")}
+            if vary and "hcg" in args.methods:
+                keys = [k for k in vary if k.split(".")[0] not in ("ebp", "cher")]
+                figures["figure3_ablation"] = plot_ablation(args.root, keys, Path(args.root) / "figure3_ablation.png")
+            for out in figures.values():
+                logging.info("figure: %s", out)
+            if args.wandb != "disabled":
+                log_figures(Path(args.root) / "figures", figures, wandb_mode=args.wandb)
+                logging.info("figures logged to wandb (%s) in %s", args.wandb, Path(args.root) / "figures")
     return 1 if result["failed"] else 0
 
 

@@ -46,3 +46,34 @@ def test_grid_runs_skips_finished_and_resumes(tmp_path):
     assert _steps(victim.run_dir) == [100, 200]  # continued from its checkpoint, nothing redone
     for r in runs[:3]:
         assert (r.run_dir / "metrics.jsonl").stat().st_mtime_ns == stamps[r.run_dir]  # untouched
+
+
+def test_grid_ablation_variants_figures_and_wandb(tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path), "--tasks", "PointMassGoal-v0",
+         "--methods", "her", "hcg", "--seeds", "0", "--jobs", "2", "--vary", "hcg.lipschitz=0.5",
+         "--", "trainer.epochs=1", *TINY],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "WANDB_MODE": "offline"},
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    variant = tmp_path / "PointMassGoal-v0" / "hcg,hcg.lipschitz=0.5" / "seed0"
+    assert (variant / "DONE.json").exists()
+    cfg = (variant / "config.yaml").read_text()
+    assert "lipschitz: 0.5" in cfg and "kind: hcg" in cfg
+    assert "lipschitz: 5.0" in (tmp_path / "PointMassGoal-v0" / "hcg" / "seed0" / "config.yaml").read_text()
+    assert "[3/3] done" in out.stderr
+    for png in ("figure2_success.png", "figure3_ablation.png"):
+        assert (tmp_path / png).read_bytes()[:4] == b"\x89PNG"
+    media = list((tmp_path / "figures" / "wandb").glob("offline-run-*/files/media/images/*.png"))
+    assert sorted(p.name.split("_0_")[0] for p in media) == ["figure2_success", "figure3_ablation"]
+
+
+def test_vary_spec_errors():
+    import pytest
+
+    from torchrl_hcg.utils.grid import parse_vary
+
+    with pytest.raises(ValueError, match="KEY=V1,V2"):
+        parse_vary(["hcg.lipschitz"])
+    with pytest.raises(ValueError, match="got 'hcg.lipschitz='"):
+        parse_vary(["hcg.lipschitz="])

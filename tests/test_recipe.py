@@ -57,3 +57,25 @@ def test_recipe_rejects_bad_config(tmp_path, arg, pattern):
     out = _run([*TINY, arg, f"logger.run_dir={tmp_path / 'x'}"], cwd=tmp_path)
     assert out.returncode != 0
     assert pattern in out.stderr
+
+
+def test_multirun_with_resume_auto_is_a_resumable_grid(tmp_path):
+    """The local path of the multi-machine grid: hydra multirun (basic launcher) with
+    resume=auto; launching the same sweep again continues every run from its checkpoint."""
+    sweep = [
+        "-m", "env.name=PointMassGoal-v0", "replay.kind=her", "seed=0,1", "resume=auto",
+        "logger.run_dir=" + str(tmp_path) + "/grid/${env.name}/${replay.kind}/seed${seed}",
+        "trainer.cycles_per_epoch=2", "trainer.updates_per_cycle=2", "trainer.batch_size=16",
+        "trainer.test_episodes=1", "replay.size=2000", "model.hidden=[16,16]", "logger.backends=[csv]",
+        "logger.progress=false", "hydra.sweep.dir=" + str(tmp_path / "multirun"),
+    ]
+    out = _run([*sweep, "trainer.epochs=1"], cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    dirs = [tmp_path / "grid" / "PointMassGoal-v0" / "her" / f"seed{s}" for s in (0, 1)]
+    assert [[r["env_steps"] for r in _rows(d)] for d in dirs] == [[100], [100]]
+    assert (out.stdout + out.stderr).count("resume=auto: starting") == 2
+    out = _run([*sweep, "trainer.epochs=2"], cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert (out.stdout + out.stderr).count("resume=auto: continuing") == 2
+    assert [[r["env_steps"] for r in _rows(d)] for d in dirs] == [[100, 200], [100, 200]]
+    assert "seed: 1" in (dirs[1] / "config.yaml").read_text()

@@ -3,7 +3,7 @@
 seed: 0
 device: cpu
 threads: 1            # torch intra-op threads of the learner process
-resume: null          # path of a run folder (or its checkpoint/) to continue
+resume: null          # path of a run folder (or its checkpoint/) to continue; auto: logger.run_dir if it has one
 
 env:
   name: FetchReach-v4

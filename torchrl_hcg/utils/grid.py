@@ -10,7 +10,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 logger = logging.getLogger(__name__)
 
@@ -19,10 +19,20 @@ DONE = "DONE.json"
 
 @dataclass(frozen=True)
 class GridRun:
+    """One run of a grid. ``method`` names the run's folder (``"hcg"``, or a variant such as
+    ``"hcg,hcg.lipschitz=1"``); ``kind`` is its ``replay.kind``; ``overrides`` are the
+    variant's extra hydra overrides."""
+
     task: str
     method: str
     seed: int
     run_dir: Path
+    kind: str = ""
+    overrides: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.kind:
+            object.__setattr__(self, "kind", self.method.split(",")[0])
 
     @property
     def done(self) -> bool:
@@ -33,25 +43,78 @@ class GridRun:
         return (self.run_dir / "checkpoint" / "trainer.pt").exists() and (self.run_dir / "config.yaml").exists()
 
 
-def plan_grid(root: str | os.PathLike, tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int]) -> list[GridRun]:
+def _applies(key: str, kind: str) -> bool:
+    section = key.split(".")[0]
+    return section not in METHOD_SECTIONS or section == kind
+
+
+METHOD_SECTIONS = ("hcg", "ebp", "cher")
+
+
+def parse_vary(specs: Sequence[str]) -> dict[str, list[str]]:
+    """``["hcg.lipschitz=1,5,20"]`` -> ``{"hcg.lipschitz": ["1", "5", "20"]}``.
+
+    Examples:
+        >>> parse_vary(["hcg.lipschitz=1,5", "hcg.num_clusters=16"])
+        {'hcg.lipschitz': ['1', '5'], 'hcg.num_clusters': ['16']}
+    """
+    out: dict[str, list[str]] = {}
+    for spec in specs:
+        key, sep, values = spec.partition("=")
+        vals = [v for v in values.split(",") if v]
+        if not sep or not key or not vals:
+            raise ValueError(f"--vary expects KEY=V1,V2,... (e.g. hcg.lipschitz=1,5,20); got {spec!r}")
+        out[key] = vals
+    return out
+
+
+def plan_grid(
+    root: str | os.PathLike,
+    tasks: Sequence[str],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    vary: Mapping[str, Sequence[str]] | None = None,
+) -> list[GridRun]:
     """Every run of the grid, laid out as ``root/<task>/<method>/seed<k>`` (what
     :func:`~torchrl_hcg.utils.plotting.load_runs` reads).
+
+    ``vary`` adds one-at-a-time ablation variants: for each ``key`` and each of its values,
+    every method the key applies to (``hcg.*`` keys to ``hcg``, ``ebp.*`` to ``ebp``,
+    ``cher.*`` to ``cher``, any other key to every method) gets a variant run in
+    ``root/<task>/<method>,<key>=<value>/seed<k>``, next to the method's default run.
 
     Examples:
         >>> [r.run_dir.as_posix() for r in plan_grid("g", ["T"], ["her"], [0, 1])]
         ['g/T/her/seed0', 'g/T/her/seed1']
+        >>> [(r.method, r.kind, r.overrides) for r in plan_grid("g", ["T"], ["her", "hcg"], [0],
+        ...                                                     vary={"hcg.lipschitz": ["1"]})]
+        [('her', 'her', ()), ('hcg', 'hcg', ()), ('hcg,hcg.lipschitz=1', 'hcg', ('hcg.lipschitz=1',))]
     """
     root = Path(root)
-    return [GridRun(t, m, int(s), root / t / m / f"seed{s}") for t in tasks for m in methods for s in seeds]
+    variants: list[tuple[str, str, tuple[str, ...]]] = [(m, m, ()) for m in methods]
+    for key, values in (vary or {}).items():
+        for m in methods:
+            if _applies(key, m):
+                variants += [(f"{m},{key}={v}", m, (f"{key}={v}",)) for v in values]
+    return [
+        GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra)
+        for t in tasks for label, kind, extra in variants for s in seeds
+    ]
+
+
+def _quote(path: os.PathLike | str) -> str:
+    """A path as a quoted hydra override value (variant folders hold ``,`` and ``=``)."""
+    return "'" + str(path).replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
 def run_command(run: GridRun, recipe: str | os.PathLike, overrides: Sequence[str] = ()) -> list[str]:
     """The recipe command of one run: fresh, or ``resume=`` when a checkpoint exists."""
     cmd = [sys.executable, str(recipe)]
     if run.resumable:
-        cmd.append(f"resume={run.run_dir}")
+        cmd.append(f"resume={_quote(run.run_dir)}")
     else:
-        cmd += [f"env.name={run.task}", f"replay.kind={run.method}", f"seed={run.seed}", f"logger.run_dir={run.run_dir}"]
+        cmd += [f"env.name={run.task}", f"replay.kind={run.kind}", f"seed={run.seed}", f"logger.run_dir={_quote(run.run_dir)}",
+                *run.overrides]
     return cmd + [*overrides, "logger.progress=false"]
 
 
@@ -72,7 +135,14 @@ def run_grid(
     """
     todo = [r for r in runs if not r.done]
     result: dict[str, list[GridRun]] = {"skipped": [r for r in runs if r.done], "ok": [], "failed": []}
-    event = on_event or (lambda what, run: logger.info("%s %s/%s/seed%d", what, run.task, run.method, run.seed))
+    finished = [len(result["skipped"])]
+
+    def default_event(what: str, run: GridRun) -> None:
+        if what == "done" or what.startswith("failed"):
+            finished[0] += 1
+        logger.info("[%d/%d] %s %s/%s/seed%d", finished[0], len(runs), what, run.task, run.method, run.seed)
+
+    event = on_event or default_event
     for r in result["skipped"]:
         event("skip", r)
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 
 def plot_success(rows: Sequence[dict], path: str | os.PathLike, *, x: str = "env_steps", y: str = "eval/success_rate", title: str = "") -> Path:
@@ -66,6 +66,31 @@ def curve_stats(seeds: Sequence[Sequence[dict]], *, x: str = "env_steps", y: str
     return xs, np.median(table, 0) if len(xs) else xs, table.std(0) if len(xs) else xs, table
 
 
+def _panel(ax, curves, *, x: str, y: str, max_x: float | None, title: str) -> None:
+    for label, seeds in curves:
+        xs, med, std, _ = curve_stats(seeds, x=x, y=y, max_x=max_x)
+        if not len(xs):
+            continue
+        line, = ax.plot(xs, med, label=f"{label} ({len(seeds)} seeds)")
+        ax.fill_between(xs, med - std, med + std, color=line.get_color(), alpha=0.2)
+    ax.set_title(title)
+    ax.set_xlabel(x.replace("_", " "))
+    ax.set_ylabel("median success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+
+
+def _save(fig, path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_curves(
     runs: dict[tuple[str, str], list[list[dict]]],
     path: str | os.PathLike,
@@ -76,7 +101,8 @@ def plot_curves(
     title_suffix: str = "",
 ) -> Path:
     """Figure 2 of the paper: median success rate against env steps with a one-std band,
-    one panel per task, one line per method (over the seeds each method has).
+    one panel per task, one line per method (over the seeds each method has), in the
+    order of ``runs``.
 
     Examples:
         >>> import tempfile, os
@@ -93,22 +119,130 @@ def plot_curves(
     tasks = sorted({t for t, _ in runs})
     fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(5 * max(1, len(tasks)), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks):
-        for (t, method), seeds in sorted(runs.items()):
-            if t != task:
+        curves = [(method, seeds) for (t, method), seeds in runs.items() if t == task]
+        _panel(ax, curves, x=x, y=y, max_x=max_x, title=task + title_suffix)
+    return _save(fig, path)
+
+
+def _config_value(run_dir: Path, key: str):
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    return OmegaConf.select(cfg, key)
+
+
+def ablation_runs(
+    root: str | os.PathLike, key: str, *, base: str = "hcg", references: Sequence[str] = ("her",)
+) -> dict[tuple[str, str], list[list[dict]]]:
+    r"""The runs of a one-at-a-time ablation over ``key`` (the folders
+    :func:`~torchrl_hcg.utils.grid.plan_grid` writes with ``vary``): ``<base>,<key>=<v>``
+    variants and the ``base`` run itself (labelled with the value its ``config.yaml``
+    holds, marked "default"), ordered by value, followed by the ``references`` methods.
+
+    Examples:
+        >>> import json, os, tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> for m in ("hcg,hcg.lipschitz=20", "hcg,hcg.lipschitz=1", "her"):
+        ...     (root / "T" / m / "seed0").mkdir(parents=True)
+        ...     _ = (root / "T" / m / "seed0" / "metrics.jsonl").write_text(
+        ...         json.dumps({"env_steps": 1, "eval/success_rate": 0.5}) + "\n")
+        >>> list(ablation_runs(root, "hcg.lipschitz"))
+        [('T', 'hcg lipschitz=1'), ('T', 'hcg lipschitz=20'), ('T', 'her')]
+    """
+    root = Path(root)
+    runs = load_runs(root)
+    short = key.split(".")[-1]
+    found: list[tuple[float | str, tuple[str, str], list[list[dict]]]] = []
+    for (task, method), seeds in runs.items():
+        if method.startswith(f"{base},{key}="):
+            value = method.split("=", 1)[1]
+        elif method == base:
+            cfgs = sorted((root / task / method).glob("*/config.yaml"))
+            if not cfgs:
                 continue
-            xs, med, std, _ = curve_stats(seeds, x=x, y=y, max_x=max_x)
-            if not len(xs):
+            value = _config_value(cfgs[0].parent, key)
+            if value is None:
                 continue
-            line, = ax.plot(xs, med, label=f"{method} ({len(seeds)} seeds)")
-            ax.fill_between(xs, med - std, med + std, color=line.get_color(), alpha=0.2)
-        ax.set_title(task + title_suffix)
-        ax.set_xlabel(x.replace("_", " "))
-        ax.set_ylabel("median success rate")
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+            value = f"{value} (default)"
+        else:
+            continue
+        raw = str(value).split(" ")[0]
+        try:
+            order: float | str = float(raw)
+        except ValueError:
+            order = raw
+        found.append((order, (task, f"{base} {short}={value}"), seeds))
+    found.sort(key=lambda item: (item[1][0], 0, item[0], "") if isinstance(item[0], float) else (item[1][0], 1, 0.0, item[0]))
+    out = {label: seeds for _, label, seeds in found}
+    for (task, method), seeds in runs.items():
+        if method in references and any(t == task for t, _ in out):
+            out[(task, method)] = seeds
+    return out
+
+
+def plot_ablation(
+    root: str | os.PathLike,
+    keys: Sequence[str],
+    path: str | os.PathLike,
+    *,
+    base: str = "hcg",
+    references: Sequence[str] = ("her",),
+    max_x: float | None = None,
+) -> Path:
+    """Figure 3 of the paper: one row of panels (one per task) for each ablated ``key``,
+    one line per value (median success, one-std band), HER as the reference.
+
+    Raises:
+        ValueError: no ablation runs for a key under ``root``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    per_key = {}
+    for key in keys:
+        runs = ablation_runs(root, key, base=base, references=references)
+        if not runs:
+            raise ValueError(
+                f"no ablation runs for {key!r} under {root}: expected folders <task>/{base},{key}=<value>/seed<k>"
+            )
+        per_key[key] = runs
+    tasks = sorted({t for runs in per_key.values() for t, _ in runs})
+    fig, axes = plt.subplots(len(keys), len(tasks), figsize=(5 * len(tasks), 3.8 * len(keys)), squeeze=False)
+    for row, key in zip(axes, keys):
+        for ax, task in zip(row, tasks):
+            curves = [(m, s) for (t, m), s in per_key[key].items() if t == task]
+            _panel(ax, curves, x="env_steps", y="eval/success_rate", max_x=max_x, title=f"{task}: {key}")
+    return _save(fig, path)
+
+
+def log_figures(
+    run_dir: str | os.PathLike,
+    figures: Mapping[str, str | os.PathLike],
+    *,
+    wandb_mode: str = "offline",
+    project: str = "torchrl-hcg",
+    exp_name: str = "figures",
+) -> Path:
+    """Logs PNG figures to a wandb run kept in ``run_dir`` (offline by default: ``wandb sync
+    run_dir/wandb/offline-run-*`` uploads it later) and returns ``run_dir``.
+
+    ``wandb_mode="disabled"`` logs nothing (the PNG files are the record).
+    """
+    from torchrl_hcg.utils.run_logger import RunLogger
+
+    run_dir = Path(run_dir)
+    if wandb_mode == "disabled":
+        return run_dir
+    missing = [str(p) for p in figures.values() if not Path(p).exists()]
+    if missing:
+        raise FileNotFoundError(f"figures to log do not exist: {missing}")
+    run_logger = RunLogger(run_dir, backends=("wandb",), project=project, exp_name=exp_name, wandb_mode=wandb_mode)
+    try:
+        for name, path in figures.items():
+            run_logger.log_image(name, path, step=0)
+    finally:
+        run_logger.close()
+    return run_dir
