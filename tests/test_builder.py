@@ -42,31 +42,38 @@ def test_good_config_passes():
     validate_config(_cfg())
 
 
-@pytest.mark.parametrize("kind", ["her", "hcg"])
-def test_hand_task_runs_through_the_same_code(kind):
+TASKS = ["FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4",
+         "HandManipulateBlockRotateXYZ-v1", "HandManipulateEgg-v1", "HandManipulatePen-v1"]
+KINDS = {"her": "HERSampler", "hcg": "HCGSampler", "ebp": "EBPSampler", "cher": "CHERSampler"}
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_every_method_runs_on_every_task_through_the_same_code(kind, task):
+    if kind == "ebp" and task == "FetchReach-v4":
+        pytest.skip("EBP has no energy for FetchReach (no object): refused, see the test below")
     from torchrl_hcg.trainers import build_trainer
 
-    cfg = {"env": {"name": "HandManipulateEgg-v1"}, "replay": {"kind": kind, "size": 5000},
+    cfg = {"env": {"name": task}, "replay": {"kind": kind, "size": 5000},
            "model": {"hidden": [16, 16]}, "hcg": {"rebuild_every": 2, "num_clusters": 4},
            "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 2, "batch_size": 16, "test_episodes": 1}}
     trainer = build_trainer(cfg)
+    assert type(trainer.replay_buffer.sampler).__name__ == KINDS[kind]
     history = trainer.train()
-    assert trainer.horizon == 100 and history[-1]["env_steps"] == 400
-    assert trainer.loss.gamma == pytest.approx(0.99)  # 1 - 1/T
+    T = 100 if task.startswith("Hand") else 50
+    assert trainer.horizon == T and history[-1]["env_steps"] == 2 * 2 * T and history[-1]["grad_steps"] == 4
+    assert trainer.loss.gamma == pytest.approx(1 - 1 / T)
     if kind == "hcg":
-        assert trainer.hooks[0].index.num_points > 0  # relative goals of 7-d (position + quaternion) goals
+        # relative goals of 3-d positions, or of 7-d (position + quaternion) Hand goals
+        assert trainer.hooks[0].index.num_points > 0
+    trainer.collector.shutdown()
 
 
-@pytest.mark.parametrize("kind", ["ebp", "cher"])
-def test_baseline_kinds_build_and_train(kind):
-    from torchrl_hcg.data import CHERSampler, EBPSampler
-    from torchrl_hcg.trainers import build_trainer
+def test_ebp_on_fetch_reach_names_the_field():
+    with pytest.raises(ValueError, match=r"replay\.kind='ebp' with env\.name='FetchReach-v4'"):
+        from torchrl_hcg.trainers import build_trainer
 
-    cfg = {"env": {"name": "FetchPush-v4"}, "replay": {"kind": kind, "size": 5000}, "model": {"hidden": [16, 16]},
-           "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 2, "batch_size": 16, "test_episodes": 1}}
-    trainer = build_trainer(cfg)
-    assert isinstance(trainer.replay_buffer.sampler, {"ebp": EBPSampler, "cher": CHERSampler}[kind])
-    assert trainer.train()[-1]["grad_steps"] == 4
+        build_trainer({"env": {"name": "FetchReach-v4"}, "replay": {"kind": "ebp", "size": 5000}})
 
 
 def test_ebp_on_a_task_without_energy_names_the_field():
