@@ -157,3 +157,28 @@ def test_seeded_buffer_is_deterministic():
     for key in ("index", "her_goal", "her_mask"):
         assert torch.equal(batches[0][key], batches[1][key])
     assert not torch.equal(batches[0]["index"], batches[2]["index"])
+
+
+def test_batched_greedy_equals_one_problem_at_a_time():
+    g = torch.Generator().manual_seed(3)
+    goals = torch.rand(5, 40, 3, generator=g)
+    sim = knn_similarity(goals, 5)
+    bias = -torch.rand(5, 40, generator=g)
+    together = greedy_select(sim, bias, 12)
+    for i in range(5):
+        assert torch.equal(knn_similarity(goals[i], 5), sim[i])
+        assert torch.equal(greedy_select(sim[i], bias[i], 12), together[i])
+
+
+@pytest.mark.parametrize("grouped, candidates", [(True, 4 * 128), (False, 512)])
+def test_groups_of_cher_size_or_one_selection(grouped, candidates):
+    sampler = CHERSampler(grouped=grouped)
+    assert sampler.groups_for(256) == ((4, 64, 128) if grouped else (1, 256, 512))
+    rb = _buffer(sampler, batch_size=256)
+    rb.extend(episodes(range(6)))
+    b = rb.sample()
+    assert b.shape == (256,) and sampler.last_num_candidates == candidates
+    # a large batch stays linear in memory when grouped (2B x 2B floats otherwise)
+    if grouped:
+        big = rb.sample(20_000)
+        assert big.shape == (20_000,) and sampler.last_num_candidates == 313 * 128

@@ -71,6 +71,7 @@ cher:
   num_neighbours: 5       # k of the goals' nearest-neighbour graph
   lambda_growth: 1.0e-4   # lambda = (1 + growth)^learning_step
   stochastic: true        # lazier-than-lazy greedy
+  grouped: true           # B/64 independent 128 -> 64 selections (CHER's size); false: one 2B -> B selection
 
 trainer:
   epochs: 50

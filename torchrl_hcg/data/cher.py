@@ -21,12 +21,13 @@ logger = logging.getLogger(__name__)
 
 
 def knn_similarity(goals: torch.Tensor, num_neighbours: int = 5) -> torch.Tensor:
-    r"""Dense ``[N, N]`` similarity of a k-nearest-neighbour graph of ``goals [N, G]``.
+    r"""Dense ``[..., N, N]`` similarity of a k-nearest-neighbour graph of ``goals [..., N, G]``.
 
     ``sim[i, j] = exp(−d_ij² / mean(d)²)`` when ``j`` is one of the ``num_neighbours``
     nearest neighbours of ``i`` or ``i`` one of ``j``'s (the graph is symmetrised), 0
-    otherwise; ``mean(d)`` is the mean length of the kNN edges and ``sim[i, i] = 1``. When
-    every edge has length 0 (identical goals) the edges get similarity 1.
+    otherwise; ``mean(d)`` is the mean length of the kNN edges (per leading index: every
+    set of ``N`` goals gets its own graph) and ``sim[i, i] = 1``. When every edge has
+    length 0 (identical goals) the edges get similarity 1.
 
     Examples:
         >>> import torch
@@ -35,23 +36,25 @@ def knn_similarity(goals: torch.Tensor, num_neighbours: int = 5) -> torch.Tensor
         tensor([[1, 1, 0],
                 [1, 1, 1],
                 [0, 1, 1]], dtype=torch.int32)
+        >>> knn_similarity(torch.rand(4, 16, 3)).shape  # 4 independent sets of 16 goals
+        torch.Size([4, 16, 16])
     """
-    if goals.ndim != 2:
-        raise ValueError(f"goals must have shape [N, G], got {tuple(goals.shape)}.")
+    if goals.ndim < 2:
+        raise ValueError(f"goals must have shape [..., N, G], got {tuple(goals.shape)}.")
     if num_neighbours < 1:
         raise ValueError(f"num_neighbours must be >= 1, got {num_neighbours}.")
-    n = goals.shape[0]
+    n = goals.shape[-2]
     x = goals.to(torch.float32)
-    sim = torch.eye(n, dtype=torch.float32, device=goals.device)
+    eye = torch.eye(n, dtype=torch.float32, device=goals.device).expand(*goals.shape[:-2], n, n)
     k = min(num_neighbours, n - 1)
     if k == 0:
-        return sim
+        return eye.clone()
     dist = torch.cdist(x, x)
-    dist.fill_diagonal_(float("inf"))
-    d, idx = dist.topk(k, dim=1, largest=False)
-    scale = d.mean().pow(2).clamp_min(1e-12)
-    knn = torch.zeros_like(sim).scatter_(1, idx, torch.exp(-d.pow(2) / scale))
-    return torch.maximum(torch.maximum(knn, knn.T), sim)
+    dist.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
+    d, idx = dist.topk(k, dim=-1, largest=False)
+    scale = d.mean(dim=(-2, -1), keepdim=True).pow(2).clamp_min(1e-12)
+    knn = torch.zeros_like(eye).scatter_(-1, idx, torch.exp(-d.pow(2) / scale))
+    return torch.maximum(torch.maximum(knn, knn.transpose(-2, -1)), eye)
 
 
 def facility_location(sim: torch.Tensor, gain_bias: torch.Tensor, subset: torch.Tensor) -> torch.Tensor:
@@ -78,6 +81,8 @@ def greedy_select(
     (vectorised over the candidates), even when the best gain is negative, so exactly
     ``k`` distinct items are returned in the order they were picked. For ``gain_bias ≥ 0``
     (or 0) ``F`` is monotone submodular and plain greedy is within ``1 − 1/e`` of the optimum.
+    Leading dimensions are independent problems solved together (``sim [..., N, N]``,
+    ``gain_bias [..., N]`` -> ``[..., k]``).
 
     ``stochastic=True`` is the lazier-than-lazy (stochastic) greedy of Mirzasoleiman et
     al. (2015): each step evaluates only a random subset of
@@ -86,8 +91,8 @@ def greedy_select(
     as what is left is the plain greedy step.
 
     Args:
-        sim: ``[N, N]`` non-negative similarities, ``sim[i, j]``: how well ``i`` covers ``j``.
-        gain_bias: ``[N]`` modular term added per selected item.
+        sim: ``[..., N, N]`` non-negative similarities, ``sim[i, j]``: how well ``i`` covers ``j``.
+        gain_bias: ``[..., N]`` modular term added per selected item.
         k: number of items to select, ``1 <= k <= N``.
 
     Keyword Args:
@@ -96,57 +101,65 @@ def greedy_select(
         generator: random generator of the stochastic subsets.
 
     Returns:
-        ``LongTensor [k]`` of selected indices.
+        ``LongTensor [..., k]`` of selected indices.
 
     Examples:
         >>> import torch
         >>> sim = torch.tensor([[1.0, 0.9, 0.0], [0.9, 1.0, 0.0], [0.0, 0.0, 1.0]])
         >>> greedy_select(sim, torch.zeros(3), 2)
         tensor([0, 2])
+        >>> greedy_select(torch.stack([sim, sim.flip(0, 1)]), torch.zeros(2, 3), 2)
+        tensor([[0, 2],
+                [1, 0]])
     """
-    if sim.ndim != 2 or sim.shape[0] != sim.shape[1]:
-        raise ValueError(f"sim must be a square [N, N] matrix, got shape {tuple(sim.shape)}.")
-    n = sim.shape[0]
-    if gain_bias.shape != (n,):
-        raise ValueError(f"gain_bias must have shape [{n}] (one per candidate), got {tuple(gain_bias.shape)}.")
+    if sim.ndim < 2 or sim.shape[-1] != sim.shape[-2]:
+        raise ValueError(f"sim must be square [..., N, N] matrices, got shape {tuple(sim.shape)}.")
+    n = sim.shape[-1]
+    if gain_bias.shape != sim.shape[:-1]:
+        raise ValueError(
+            f"gain_bias must have shape {list(sim.shape[:-1])} (one per candidate), got {tuple(gain_bias.shape)}."
+        )
     if not 1 <= k <= n:
         raise ValueError(f"k must be in [1, N={n}], got {k}.")
     if bool((sim < 0).any()):
         raise ValueError("sim must be non-negative (facility location needs sim >= 0).")
     if stochastic and not 0.0 < epsilon < 1.0:
         raise ValueError(f"epsilon must be in (0, 1), got {epsilon}.")
-    sim = sim.to(torch.float32)
-    bias = gain_bias.to(device=sim.device, dtype=torch.float32)
-    cover = torch.zeros(n, dtype=torch.float32, device=sim.device)
-    available = torch.ones(n, dtype=torch.bool, device=sim.device)
+    lead = sim.shape[:-2]
+    sim = sim.to(torch.float32).reshape(-1, n, n)
+    bias = gain_bias.to(device=sim.device, dtype=torch.float32).reshape(-1, n)
+    b = sim.shape[0]
+    rows = torch.arange(b, device=sim.device)
+    cover = torch.zeros(b, n, dtype=torch.float32, device=sim.device)
+    available = torch.ones(b, n, dtype=torch.bool, device=sim.device)
     subset_size = math.ceil(n / k * math.log(1.0 / epsilon)) if stochastic else n
-    chosen = torch.empty(k, dtype=torch.long, device=sim.device)
+    chosen = torch.empty(b, k, dtype=torch.long, device=sim.device)
     # random subset keys of every step, drawn at once (only used while subset_size < items left)
-    all_keys = torch.rand(k, n, generator=generator).to(sim.device) if subset_size < n else None
+    all_keys = torch.rand(k, b, n, generator=generator).to(sim.device) if subset_size < n else None
     for step in range(k):
-        left = n - step
-        if subset_size >= left:
-            cand = available.nonzero().squeeze(-1)
+        if subset_size >= n - step:
+            gains = (sim - cover.unsqueeze(1)).clamp_min(0.0).sum(-1) + bias
+            best = gains.masked_fill(~available, float("-inf")).argmax(-1)
         else:
             keys = all_keys[step].masked_fill(~available, 2.0)  # taken items: never among the smallest
-            cand = keys.topk(subset_size, largest=False).indices
-        gains = (sim[cand] - cover).clamp_min(0.0).sum(1) + bias[cand]
-        best = cand[gains.argmax()]
-        chosen[step] = best
-        available[best] = False
-        cover = torch.maximum(cover, sim[best])
-    return chosen
+            cand = keys.topk(subset_size, dim=-1, largest=False).indices  # [b, s]
+            rows_c = sim.gather(1, cand.unsqueeze(-1).expand(b, subset_size, n))  # [b, s, n]
+            gains = (rows_c - cover.unsqueeze(1)).clamp_min(0.0).sum(-1) + bias.gather(1, cand)
+            best = cand.gather(1, gains.argmax(-1, keepdim=True)).squeeze(-1)
+        chosen[:, step] = best
+        available[rows, best] = False
+        cover = torch.maximum(cover, sim[rows, best])
+    return chosen.reshape(*lead, k)
 
 
 class CHERSampler(HERSampler):
     r"""CHER: HER ``future`` candidates filtered by a diversity/proximity curriculum.
 
-    For a batch of size ``B`` the sampler draws
-    ``N = ceil(B · num_candidates / num_selected)`` candidate transitions exactly as
+    For a batch of size ``B`` the sampler draws candidate transitions exactly as
     :class:`~torchrl_hcg.data.HERSampler` (``(e, t)`` uniform, relabel mask with
-    probability ``1 − 1/(1 + replay_k)``, HER ``future`` goals), i.e. CHER's 128 → 64
-    (a 2:1 ratio: 512 candidates for a batch of 256), and keeps ``B`` of them by greedy
-    maximisation (:func:`greedy_select`) of
+    probability ``1 − 1/(1 + replay_k)``, HER ``future`` goals), ``num_candidates`` for
+    every ``num_selected`` it keeps (CHER's 128 → 64), and keeps ``B`` of them by greedy
+    maximisation (:func:`greedy_select`), within each group of candidates, of
 
     .. math::
         F(S) = \sum_{j \le N} \max_{i \in S} \mathrm{sim}(g_i, g_j)
@@ -167,9 +180,14 @@ class CHERSampler(HERSampler):
     * ``learning_step`` counts this sampler's :meth:`sample` calls (one per gradient
       step); the call with ``learning_step = s`` uses ``λ = (1 + lambda_growth)^s``.
 
+    Groups (``grouped=True``, the default): a batch of 256 is 4 independent selections of
+    64 out of 128 candidates, CHER's own selection size, solved together (batched
+    greedy: 64 steps over ``[4, 128, 128]``; memory and time linear in ``B``).
+    ``grouped=False``: one selection of ``B`` out of ``2B`` (``O(B²)`` memory, ``B``
+    steps). See :meth:`groups_for`.
+
     By default the greedy is CHER's lazier-than-lazy (stochastic) greedy, drawn with the
-    buffer's generator; ``stochastic=False`` runs the plain greedy (``B`` vectorised
-    ``O(N²)`` steps).
+    buffer's generator; ``stochastic=False`` runs the plain greedy.
 
     Args:
         replay_k: HER ratio (relabel probability ``1 − 1/(1 + replay_k)``).
@@ -179,6 +197,8 @@ class CHERSampler(HERSampler):
         num_neighbours: k of the kNN graph.
         lambda_growth: ``λ = (1 + lambda_growth)^learning_step`` (CHER: 1e-4).
         stochastic, epsilon: lazier-than-lazy greedy and its accuracy.
+        grouped: independent selections of ``num_candidates -> num_selected`` (default)
+            instead of one selection over the whole batch's candidates.
         achieved_goal_key: post-step achieved goals, source of the HER goals.
         proximity_achieved_goal_key: achieved goal the proximity is measured to.
         desired_goal_key: stored goal of un-relabelled candidates.
@@ -209,6 +229,7 @@ class CHERSampler(HERSampler):
         lambda_growth: float = 1e-4,
         stochastic: bool = True,
         epsilon: float = 0.1,
+        grouped: bool = True,
         achieved_goal_key: NestedKey = ("next", "achieved_goal"),
         proximity_achieved_goal_key: NestedKey = "achieved_goal",
         desired_goal_key: NestedKey = "desired_goal",
@@ -233,6 +254,7 @@ class CHERSampler(HERSampler):
         self.lambda_growth = float(lambda_growth)
         self.stochastic = bool(stochastic)
         self.epsilon = float(epsilon)
+        self.grouped = bool(grouped)
         self.proximity_achieved_goal_key = proximity_achieved_goal_key
         self.desired_goal_key = desired_goal_key
         self.learning_step = 0
@@ -245,13 +267,29 @@ class CHERSampler(HERSampler):
         """``λ`` of the next :meth:`sample` call: ``(1 + lambda_growth)^learning_step``."""
         return (1.0 + self.lambda_growth) ** self.learning_step
 
+    def groups_for(self, batch_size: int) -> tuple[int, int, int]:
+        """``(groups, selected per group, candidates per group)`` of a batch.
+
+        Grouped (the default): ``G = ceil(B / num_selected)`` independent selections of
+        ``k = ceil(B / G)`` out of ``ceil(k · num_candidates / num_selected)`` candidates
+        (for ``B = 256``: 4 × (128 → 64), CHER's own selection size). Not grouped: one
+        selection of ``B`` out of ``ceil(B · num_candidates / num_selected)``.
+        """
+        if not self.grouped:
+            return 1, batch_size, math.ceil(batch_size * self.num_candidates / self.num_selected)
+        groups = math.ceil(batch_size / self.num_selected)
+        k = math.ceil(batch_size / groups)
+        return groups, k, math.ceil(k * self.num_candidates / self.num_selected)
+
     def candidates_for(self, batch_size: int) -> int:
-        """``ceil(batch_size · num_candidates / num_selected)``."""
-        return math.ceil(batch_size * self.num_candidates / self.num_selected)
+        """How many candidate transitions a batch of ``batch_size`` draws."""
+        groups, _, per_group = self.groups_for(batch_size)
+        return groups * per_group
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[tuple[torch.Tensor, torch.Tensor], dict]:
         num_episodes, horizon = _episode_shape(storage)
-        n = self.candidates_for(batch_size)
+        groups, k, per_group = self.groups_for(batch_size)
+        n = groups * per_group
         ep, t = self.draw_transitions(num_episodes, horizon, n)
         mask = self.draw_mask(n)
         her_goals = self.hindsight_goals(storage, ep, t, num_episodes, horizon)
@@ -260,11 +298,14 @@ class CHERSampler(HERSampler):
         achieved = read_storage(storage, self.proximity_achieved_goal_key, (ep, t))
         proximity = (goals.float() - achieved.float()).norm(dim=-1)
         lam = self.current_lambda
-        sim = knn_similarity(goals, self.num_neighbours)
-        sel = greedy_select(
-            sim, -lam * proximity, batch_size, stochastic=self.stochastic, epsilon=self.epsilon,
-            generator=self._generator(),
-        ).to(ep.device)
+        sim = knn_similarity(goals.reshape(groups, per_group, -1), self.num_neighbours)
+        picked = greedy_select(
+            sim, -lam * proximity.reshape(groups, per_group), k, stochastic=self.stochastic,
+            epsilon=self.epsilon, generator=self._generator(),
+        )
+        offsets = torch.arange(groups, device=picked.device).unsqueeze(-1) * per_group
+        # greedy order inside each group: the last group's latest picks are dropped first
+        sel = (picked + offsets).reshape(-1)[:batch_size].to(ep.device)
         self.learning_step += 1
         self.last_num_candidates = n
         self.last_lambda = lam
@@ -300,5 +341,5 @@ class CHERSampler(HERSampler):
         return (
             f"{type(self).__name__}(replay_k={self.replay_k}, num_candidates={self.num_candidates}, "
             f"num_selected={self.num_selected}, num_neighbours={self.num_neighbours}, "
-            f"learning_step={self.learning_step}, stochastic={self.stochastic})"
+            f"learning_step={self.learning_step}, stochastic={self.stochastic}, grouped={self.grouped})"
         )

@@ -1,0 +1,86 @@
+"""Training-step cost of each replay kind over HER's, on one buffer size, in one run.
+
+    .venv/bin/python benchmarks/method_cost.py            # 1e6 transitions
+    .venv/bin/python benchmarks/method_cost.py --quick    # 1e5 transitions, fewer repeats
+
+For her, ebp, cher and hcg with the default config (batch 256, 40 updates a cycle) on a
+FetchPush-sized synthetic buffer (random-walk episodes with lifted "object" goals, see
+``_synthetic.py``), prints the seconds per gradient step (sampling + relabelling + loss +
+backward + Adam, with the cycle's target update and hooks) and its ratio to HER's,
+medians over repeats that interleave the methods. Each method's sampler alone is also
+timed (``rb.sample`` per batch), since that is where the methods differ. A fair
+comparison of methods in wall-clock reports these ratios next to the success curves.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import faiss
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hcg_overhead import _cpu, _fill, _time_cycle, _trainer  # noqa: E402
+
+KINDS = ("her", "ebp", "cher", "hcg")
+
+
+def _time_sample(trainer, n: int = 20) -> float:
+    rb = trainer.replay_buffer
+    t0 = time.perf_counter()
+    for _ in range(n):
+        rb.sample(trainer.config.batch_size)
+    return (time.perf_counter() - t0) / n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="1e5 transitions and fewer repeats")
+    ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
+    ap.add_argument("--json", type=str, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    faiss.omp_set_num_threads(args.threads)
+    size = 100_000 if args.quick else 1_000_000
+    repeats = args.repeats or (3 if args.quick else 5)
+    kinds = ["her"] + [k for k in args.kinds if k != "her"]
+    print(f"machine: {_cpu()}, {torch.get_num_threads()} torch thread(s); buffer {size} transitions, batch 256")
+    trainers = {}
+    for kind in kinds:
+        t0 = time.perf_counter()
+        trainers[kind] = _trainer(kind, size, 0, {})
+        _fill(trainers[kind], size // 50)
+        for hook in trainers[kind].hooks:  # HCG: build the index and fit the curriculum once
+            if hasattr(hook, "index"):
+                hook.index.rebuild(trainers[kind].replay_buffer)
+                trainers[kind].loss.invalidate_cache()
+                hook.update_curriculum()
+        print(f"  {kind}: buffer filled in {time.perf_counter() - t0:.1f} s", flush=True)
+    for t in trainers.values():  # warm-up
+        _time_cycle(t)
+    step = {k: [] for k in kinds}
+    sample = {k: [] for k in kinds}
+    for r in range(repeats):
+        order = kinds if r % 2 == 0 else kinds[::-1]
+        for k in order:
+            step[k].append(_time_cycle(trainers[k]))
+            sample[k].append(_time_sample(trainers[k]))
+        print(f"  repeat {r + 1}/{repeats} done", flush=True)
+    med = {k: statistics.median(v) for k, v in step.items()}
+    med_s = {k: statistics.median(v) for k, v in sample.items()}
+    print("| method | ms per gradient step | / HER | ms per rb.sample(256) | / HER |")
+    print("|---|---|---|---|---|")
+    for k in kinds:
+        print(f"| {k} | {1e3 * med[k]:.1f} | {med[k] / med['her']:.2f} | {1e3 * med_s[k]:.2f} | {med_s[k] / med_s['her']:.2f} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"size": size, "step_s": step, "sample_s": sample}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
