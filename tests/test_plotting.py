@@ -25,3 +25,25 @@ def test_curves_median_std_and_png(tmp_path):
     assert out.exists() and out.read_bytes()[:4] == b"\x89PNG"
     single = plot_success(runs[("T", "hcg")][0], tmp_path / "s.png")
     assert single.exists()
+
+
+def test_plot_results_script_figure3_and_table(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    for method, vals in {"her": [0.0, 0.2], "hcg": [0.1, 0.5], "hcg,hcg.lipschitz=1": [0.0, 0.9],
+                         "hcg,hcg.lipschitz=20": [0.1, 0.3]}.items():
+        for seed in (0, 1):
+            _write(tmp_path, "T", method, seed, vals)
+    (tmp_path / "T" / "hcg" / "seed0" / "config.yaml").write_text("hcg:\n  lipschitz: 5.0\n")
+    script = Path(__file__).resolve().parents[1] / "recipes" / "plot_results.py"
+    out = subprocess.run([sys.executable, str(script), str(tmp_path), str(tmp_path / "f2.png"), "--budgets", "2000",
+                          "--ablation", "hcg.lipschitz", "--wandb", "disabled"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "f2.png").exists() and (tmp_path / "f2_ablation.png").exists()
+    lines = out.stdout.splitlines()
+    assert "| T | hcg | 2 | 0.50 ± 0.00 | 0.300 (to 2000 steps) |" in lines  # Figure 2 rows: no variants
+    assert "| T | hcg,hcg.lipschitz=1 | 2 | 0.90 ± 0.00 | 0.450 (to 2000 steps) |" in lines
+    runs = __import__("torchrl_hcg.utils.plotting", fromlist=["ablation_runs"]).ablation_runs(tmp_path, "hcg.lipschitz")
+    assert [m for _, m in runs] == ["hcg lipschitz=1", "hcg lipschitz=5.0 (default)", "hcg lipschitz=20", "her"]
