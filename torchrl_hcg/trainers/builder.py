@@ -115,6 +115,9 @@ def validate_config(cfg: Any) -> None:
         )
 
 
+EVAL_SEED_OFFSET = 10_000  # the evaluation env of a run with seed s is seeded s + 10_000
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -238,7 +241,7 @@ def build_trainer(
     )
     workers = int(_get(cfg, "env.num_workers", 1))
     collector = make_collector(env_fn, behaviour, loop.episodes_per_cycle * T, workers, seed)
-    eval_env = _env_factory(name, seed + 10_000, device, env_kwargs)()
+    eval_env = _env_factory(name, seed + EVAL_SEED_OFFSET, device, env_kwargs)()
     return GoalDDPGTrainer(
         collector=collector,
         replay_buffer=rb,
