@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/method_cost.py            # 1e6 transitions
     .venv/bin/python benchmarks/method_cost.py --quick    # 1e5 transitions, fewer repeats
 
-For her, ebp, cher and hcg with the default config (batch 256, 40 updates a cycle) on a
+For her, ebp, cher and hcg (and, with ``--kinds ... cher_global``, CHER with one
+2B -> B selection instead of its default groups) with the default config (batch 256, 40 updates a cycle) on a
 FetchPush-sized synthetic buffer (random-walk episodes with lifted "object" goals, see
 ``_synthetic.py``), prints the seconds per gradient step (sampling + relabelling + loss +
 backward + Adam, with the cycle's target update and hooks) and its ratio to HER's,
@@ -24,9 +25,20 @@ import faiss
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hcg_overhead import _cpu, _fill, _time_cycle, _trainer  # noqa: E402
+from hcg_overhead import _cpu, _fill, _time_cycle  # noqa: E402
 
-KINDS = ("her", "ebp", "cher", "hcg")
+from torchrl_hcg.trainers import build_trainer  # noqa: E402
+
+# cher_global: CHER with one 2B -> B selection instead of B/64 groups of 128 -> 64
+KINDS = ("her", "ebp", "cher", "hcg", "cher_global")
+
+
+def _make(kind: str, size: int):
+    cfg = {"seed": 0, "env": {"name": "FetchPush-v4"}, "replay": {"kind": kind.split("_")[0], "size": size},
+           "trainer": {"updates_per_cycle": 40, "batch_size": 256}}
+    if kind == "cher_global":
+        cfg["cher"] = {"grouped": False}
+    return build_trainer(cfg)
 
 
 def _time_sample(trainer, n: int = 20) -> float:
@@ -42,7 +54,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="1e5 transitions and fewer repeats")
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
+    ap.add_argument("--kinds", nargs="+", default=list(KINDS[:4]), choices=KINDS)
     ap.add_argument("--json", type=str, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -54,7 +66,7 @@ def main() -> None:
     trainers = {}
     for kind in kinds:
         t0 = time.perf_counter()
-        trainers[kind] = _trainer(kind, size, 0, {})
+        trainers[kind] = _make(kind, size)
         _fill(trainers[kind], size // 50)
         for hook in trainers[kind].hooks:  # HCG: build the index and fit the curriculum once
             if hasattr(hook, "index"):
