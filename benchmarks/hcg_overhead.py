@@ -72,17 +72,24 @@ def _time_cycle(trainer) -> float:
     return (time.perf_counter() - t0) / trainer.config.updates_per_cycle
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def parse_bench_args(doc: str, add_args=None):
+    """The options both buffer benchmarks share; sets the torch and FAISS thread counts.
+    Returns ``(args, buffer size, repeats)``."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="1e5 transitions and fewer repeats")
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=str, default=None)
+    if add_args is not None:
+        add_args(ap)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     faiss.omp_set_num_threads(args.threads)
-    size = 100_000 if args.quick else 1_000_000
-    repeats = args.repeats or (3 if args.quick else 5)
+    return args, 100_000 if args.quick else 1_000_000, args.repeats or (3 if args.quick else 5)
+
+
+def main() -> None:
+    args, size, repeats = parse_bench_args(__doc__)
     n_eps = size // 50
     print(f"machine: {_cpu()}, {torch.get_num_threads()} torch thread(s), faiss threads {args.threads}")
     print(f"torch {torch.__version__}, faiss {faiss.__version__}, python {platform.python_version()}")

@@ -14,19 +14,17 @@ comparison of methods in wall-clock reports these ratios next to the success cur
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import faiss
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _synthetic import random_walk_episodes  # noqa: E402
-from hcg_overhead import _cpu, _time_cycle  # noqa: E402
+from hcg_overhead import _cpu, _time_cycle, parse_bench_args  # noqa: E402
 
 from torchrl_hcg.trainers import build_trainer  # noqa: E402
 
@@ -60,17 +58,8 @@ def _time_sample(trainer, n: int = 20) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="1e5 transitions and fewer repeats")
-    ap.add_argument("--repeats", type=int, default=None)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--kinds", nargs="+", default=list(KINDS[:4]), choices=KINDS)
-    ap.add_argument("--json", type=str, default=None)
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    faiss.omp_set_num_threads(args.threads)
-    size = 100_000 if args.quick else 1_000_000
-    repeats = args.repeats or (3 if args.quick else 5)
+    args, size, repeats = parse_bench_args(
+        __doc__, lambda ap: ap.add_argument("--kinds", nargs="+", default=list(KINDS[:4]), choices=KINDS))
     kinds = ["her"] + [k for k in args.kinds if k != "her"]
     print(f"machine: {_cpu()}, {torch.get_num_threads()} torch thread(s); buffer {size} transitions, batch 256")
     trainers = {}
