@@ -28,6 +28,8 @@ def _cfg(**over):
         ({"optim__gamma": 1.5}, r"optim\.gamma must be in \(0, 1\)"),
         ({"replay__size": 10}, r"replay\.size=10 must hold at least one episode"),
         ({"model__goal_input": "relatve"}, r"model\.goal_input='relatve' is unknown"),
+        ({"hcg__bound_mode": "min"}, r"hcg\.bound_mode='min' is unknown; expected one of \['replace', 'max'\]"),
+        ({"hcg__neighbour_dtype": "fp16"}, r"hcg\.neighbour_dtype='fp16' is unknown"),
         ({"env__num_workers": 2, "trainer__episodes_per_cycle": 3}, r"episodes_per_cycle=3 must be a multiple of env\.num_workers=2"),
         ({"env__name": "Pendulum-v1"}, r"env\.name='Pendulum-v1'.*expected observation keys"),
         ({"env__name": "NoSuchTask-v9"}, r"env\.name='NoSuchTask-v9'.*FetchPush-v4"),

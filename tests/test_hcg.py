@@ -32,7 +32,7 @@ class LinearCritic(nn.Module):
         return self.w * (-obs[..., :1] + a[..., :1])
 
 
-def _loss(eps2, lipschitz, use_bound=True):
+def _loss(eps2, lipschitz, use_bound=True, bound_mode="replace"):
     keys = ["observation", "desired_goal", "achieved_goal"]
     actor = TensorDictModule(ZeroActor(), in_keys=keys, out_keys=["action"])
     critic = TensorDictModule(LinearCritic(), in_keys=[*keys, "action"], out_keys=["state_action_value"])
@@ -46,7 +46,8 @@ def _loss(eps2, lipschitz, use_bound=True):
                           "action": torch.tensor([[1.0], [-1.0], [0.0]]), "goal_feature": dg - ag}, [3])
     index.index.build(obs, dg - ag, payload)
     index.version += 1
-    loss = HCGDDPGLoss(actor, critic, index, gamma=GAMMA, lipschitz=lipschitz, eps2=eps2, use_bound=use_bound, action_l2=0.0)
+    loss = HCGDDPGLoss(actor, critic, index, gamma=GAMMA, lipschitz=lipschitz, eps2=eps2, use_bound=use_bound, action_l2=0.0,
+                       bound_mode=bound_mode)
     return loss
 
 
@@ -70,6 +71,20 @@ def test_unfamiliar_state_uses_lipschitz_bound():
     assert info["hcg/replaced_fraction"].item() == 1.0
     assert info["hcg/mean_F"].item() == pytest.approx(2.0)
     assert info["hcg/bound_gap"].item() == pytest.approx(-2.5 - -2.0)
+
+
+def test_bound_mode_max_only_raises_the_value():
+    # same case as above: the bound -2.5 is below Q'(s, pi) = -2, so "max" keeps -2
+    loss = _loss(eps2=3.0, lipschitz=2.0, bound_mode="max")
+    target, info = loss.value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-1 + GAMMA * -2.0])
+    assert info["hcg/replaced_fraction"].item() == 0.0
+    # with L = 0 the bound is max(-1.5, -2.5) = -1.5 > -2: "max" takes it, as "replace" does
+    for mode in ("max", "replace"):
+        target, info = _loss(eps2=3.0, lipschitz=0.0, bound_mode=mode).value_target(_batch([2.0]))
+        assert target.tolist() == pytest.approx([-1 + GAMMA * -1.5]) and info["hcg/replaced_fraction"].item() == 1.0
+    with pytest.raises(ValueError, match="bound_mode must be 'replace'"):
+        _loss(eps2=3.0, lipschitz=2.0, bound_mode="min")
 
 
 def test_familiar_state_keeps_usual_target():

@@ -47,6 +47,7 @@ hcg:
   radius: 1.0             # eps1, neighbourhood radius of Eq. 3 (normalised units)
   lipschitz: 5.0          # L of Eqs. 5-6
   eps2: 1.0               # likelihood threshold of Eq. 6 (F <= eps2: use the bound)
+  bound_mode: replace     # replace: Eq. 6 as written | max: the bound may only raise the value
   alpha: -0.5             # skew exponent of p_he, in [-1, 0]
   rebuild_every: 50       # episodes between index / k-means rebuilds
   curriculum_every: 10    # cycles between curriculum (GMM) updates

@@ -201,12 +201,15 @@ def hcg_next_value(
     bound: Tensor,
     has_neighbours: Tensor,
     eps2: float,
+    mode: str = "replace",
 ) -> tuple[Tensor, Tensor]:
     """The modified next-state value of Eq. 6.
 
     Uses ``q_policy`` (the critic at the policy's action) where the visitation is
-    familiar (``F > eps2``) or where no neighbour is available, and the Lipschitz
-    ``bound`` otherwise.
+    familiar (``F > eps2``) or where no neighbour is available, and otherwise the
+    Lipschitz ``bound`` (``mode="replace"``, Eq. 6 as written) or
+    ``max(q_policy, bound)`` (``mode="max"``: the bound as a lower bound only, which can
+    raise a pessimistic estimate but never lower one).
 
     Args:
         q_policy: ``[B]`` ``Q(s_{t+1}, g~, pi(s_{t+1}, g~))``.
@@ -215,6 +218,7 @@ def hcg_next_value(
         has_neighbours: ``[B]`` bool, whether the query has at least one valid
             neighbour (``mask.any(-1)``).
         eps2: the likelihood threshold ``eps2 >= 0``.
+        mode: ``"replace"`` (Eq. 6) or ``"max"``.
 
     Returns:
         ``(value, replaced)``: ``value`` ``[B]`` the next-state value to bootstrap
@@ -227,6 +231,9 @@ def hcg_next_value(
         ...                       eps2=1.0)
         >>> v, r
         (tensor([-3., -1.]), tensor([ True, False]))
+        >>> hcg_next_value(torch.tensor([-1.0, -5.0]), torch.tensor([0.5, 0.5]),
+        ...                torch.tensor([-3.0, -3.0]), torch.tensor([True, True]), eps2=1.0, mode="max")
+        (tensor([-1., -3.]), tensor([False,  True]))
     """
     _check_finite_nonneg("eps2", eps2)
     for name, t in (("F", F), ("bound", bound), ("has_neighbours", has_neighbours)):
@@ -237,7 +244,11 @@ def hcg_next_value(
             )
     if has_neighbours.dtype != torch.bool:
         raise TypeError(f"has_neighbours must be a bool tensor, got {has_neighbours.dtype}.")
+    if mode not in ("replace", "max"):
+        raise ValueError(f"mode must be 'replace' (Eq. 6) or 'max', got {mode!r}.")
     replaced = (F <= eps2) & has_neighbours
+    if mode == "max":
+        replaced = replaced & (bound > q_policy)
     value = torch.where(replaced, bound, q_policy)
     return value, replaced
 

@@ -42,6 +42,9 @@ class HCGDDPGLoss(GoalDDPGLoss):
     Keyword Args:
         lipschitz: ``L`` of Eqs. 5 and 6.
         eps2: likelihood threshold ``ε2``.
+        bound_mode: ``"replace"`` (Eq. 6: the bound replaces the value of an unfamiliar
+            next state) or ``"max"`` (it may only raise it); see
+            :func:`~torchrl_hcg.objectives.bounds.hcg_next_value`.
         use_bound: False gives the plain DDPG target (ablation) while still logging F.
         neighbour_dtype: ``torch.bfloat16`` runs the neighbours' forward passes under CPU
             autocast (see ``benchmarks/hcg_overhead.py`` for its error against fp32).
@@ -72,6 +75,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
         *,
         lipschitz: float = 5.0,
         eps2: float = 1.0,
+        bound_mode: str = "replace",
         use_bound: bool = True,
         neighbour_dtype: torch.dtype = torch.float32,
         **kwargs,
@@ -86,6 +90,9 @@ class HCGDDPGLoss(GoalDDPGLoss):
         self.__dict__["index"] = index
         self.lipschitz = float(lipschitz)
         self.eps2 = float(eps2)
+        if bound_mode not in ("replace", "max"):
+            raise ValueError(f"bound_mode must be 'replace' (Eq. 6) or 'max', got {bound_mode!r}.")
+        self.bound_mode = bound_mode
         self.use_bound = use_bound
         self.neighbour_dtype = neighbour_dtype
         self._cache_version = -1
@@ -154,7 +161,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
         has_nb = mask.any(-1)
         F = likelihood(q_policy, q_nb_pi, mask)
         bound = lipschitz_bound(q_nb_a, dist, mask, self.lipschitz)
-        value, replaced = hcg_next_value(q_policy, F, bound, has_nb, self.eps2)
+        value, replaced = hcg_next_value(q_policy, F, bound, has_nb, self.eps2, self.bound_mode)
         if not self.use_bound:
             value, replaced = q_policy, torch.zeros_like(replaced)
         finite_F = F[has_nb & torch.isfinite(F)]

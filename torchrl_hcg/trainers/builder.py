@@ -107,6 +107,10 @@ def validate_config(cfg: Any) -> None:
     goal_input = _get(cfg, "model.goal_input", "absolute")
     if goal_input not in GOAL_INPUTS:
         raise ValueError(f"Config field model.goal_input={goal_input!r} is unknown; expected one of {list(GOAL_INPUTS)}.")
+    for field, allowed in (("hcg.bound_mode", ("replace", "max")), ("hcg.neighbour_dtype", ("bfloat16", "float32"))):
+        value = _get(cfg, field, allowed[0])
+        if value not in allowed:
+            raise ValueError(f"Config field {field}={value!r} is unknown; expected one of {list(allowed)}.")
     workers = int(_get(cfg, "env.num_workers", 1))
     per_cycle = int(_get(cfg, "trainer.episodes_per_cycle", 2))
     if per_cycle % workers:
@@ -323,6 +327,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         index=index,
         lipschitz=float(h("lipschitz", 5.0)),
         eps2=float(h("eps2", 1.0)),
+        bound_mode=str(h("bound_mode", "replace")),
         use_bound=bool(h("lower_bound", True)),
         neighbour_dtype=dtype,
     )
