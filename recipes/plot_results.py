@@ -48,7 +48,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ablation-out", default=None, help="Figure 3 PNG (default: OUT with _ablation)")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"])
     args = ap.parse_args(argv)
-    runs = {k: v for k, v in load_runs(args.root).items()
+    all_runs = load_runs(args.root)
+    runs = {k: v for k, v in all_runs.items()
             if (args.tasks is None or k[0] in args.tasks)
             and (k[1] in args.methods if args.methods else "," not in k[1])}
     if not runs:
@@ -59,12 +60,13 @@ def main(argv=None) -> int:
     if args.ablation:
         out = Path(args.ablation_out or Path(args.out).with_name(Path(args.out).stem + "_ablation.png"))
         try:
-            figures["figure3_ablation"] = plot_ablation(args.root, args.ablation, out, max_x=args.max_steps)
+            figures["figure3_ablation"] = plot_ablation(args.root, args.ablation, out, max_x=args.max_steps,
+                                                        runs=all_runs)
         except ValueError as err:
             raise SystemExit(str(err))
         print(f"wrote {out}")
         for key in args.ablation:
-            variants = {k: v for k, v in load_runs(args.root).items() if k[1].startswith(f"hcg,{key}=")}
+            variants = {k: v for k, v in all_runs.items() if k[1].startswith(f"hcg,{key}=")}
             print("\n".join(table(variants, args.budgets, args.max_steps)[2:]))
     if args.wandb != "disabled":
         d = log_figures(Path(args.root) / "figures", figures, wandb_mode=args.wandb)

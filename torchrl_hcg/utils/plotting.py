@@ -132,12 +132,18 @@ def _config_value(run_dir: Path, key: str):
 
 
 def ablation_runs(
-    root: str | os.PathLike, key: str, *, base: str = "hcg", references: Sequence[str] = ("her",)
+    root: str | os.PathLike,
+    key: str,
+    *,
+    base: str = "hcg",
+    references: Sequence[str] = ("her",),
+    runs: dict[tuple[str, str], list[list[dict]]] | None = None,
 ) -> dict[tuple[str, str], list[list[dict]]]:
     r"""The runs of a one-at-a-time ablation over ``key`` (the folders
     :func:`~torchrl_hcg.utils.grid.plan_grid` writes with ``vary``): ``<base>,<key>=<v>``
     variants and the ``base`` run itself (labelled with the value its ``config.yaml``
     holds, marked "default"), ordered by value, followed by the ``references`` methods.
+    ``runs`` is :func:`load_runs` of ``root`` when the caller has read it already.
 
     Examples:
         >>> import json, os, tempfile
@@ -151,29 +157,26 @@ def ablation_runs(
         [('T', 'hcg lipschitz=1'), ('T', 'hcg lipschitz=20'), ('T', 'her')]
     """
     root = Path(root)
-    runs = load_runs(root)
+    runs = load_runs(root) if runs is None else runs
     short = key.split(".")[-1]
-    found: list[tuple[float | str, tuple[str, str], list[list[dict]]]] = []
+    found: list[tuple[tuple, tuple[str, str], list[list[dict]]]] = []
     for (task, method), seeds in runs.items():
         if method.startswith(f"{base},{key}="):
-            value = method.split("=", 1)[1]
+            value, note = method.split("=", 1)[1], ""
         elif method == base:
             cfgs = sorted((root / task / method).glob("*/config.yaml"))
-            if not cfgs:
-                continue
-            value = _config_value(cfgs[0].parent, key)
+            value = _config_value(cfgs[0].parent, key) if cfgs else None
             if value is None:
                 continue
-            value = f"{value} (default)"
+            note = " (default)"
         else:
             continue
-        raw = str(value).split(" ")[0]
-        try:
-            order: float | str = float(raw)
+        try:  # numeric values in numeric order, then any others by name
+            order: tuple = (task, 0, float(str(value)), "")
         except ValueError:
-            order = raw
-        found.append((order, (task, f"{base} {short}={value}"), seeds))
-    found.sort(key=lambda item: (item[1][0], 0, item[0], "") if isinstance(item[0], float) else (item[1][0], 1, 0.0, item[0]))
+            order = (task, 1, 0.0, str(value))
+        found.append((order, (task, f"{base} {short}={value}{note}"), seeds))
+    found.sort(key=lambda item: item[0])
     out = {label: seeds for _, label, seeds in found}
     for (task, method), seeds in runs.items():
         if method in references and any(t == task for t, _ in out):
@@ -189,9 +192,11 @@ def plot_ablation(
     base: str = "hcg",
     references: Sequence[str] = ("her",),
     max_x: float | None = None,
+    runs: dict[tuple[str, str], list[list[dict]]] | None = None,
 ) -> Path:
     """Figure 3 of the paper: one row of panels (one per task) for each ablated ``key``,
-    one line per value (median success, one-std band), HER as the reference.
+    one line per value (median success, one-std band), HER as the reference. ``runs``:
+    as for :func:`ablation_runs`.
 
     Raises:
         ValueError: no ablation runs for a key under ``root``.
@@ -201,15 +206,16 @@ def plot_ablation(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    runs = load_runs(root) if runs is None else runs
     per_key = {}
     for key in keys:
-        runs = ablation_runs(root, key, base=base, references=references)
-        if not runs:
+        selected = ablation_runs(root, key, base=base, references=references, runs=runs)
+        if not selected:
             raise ValueError(
                 f"no ablation runs for {key!r} under {root}: expected folders <task>/{base},{key}=<value>/seed<k>"
             )
-        per_key[key] = runs
-    tasks = sorted({t for runs in per_key.values() for t, _ in runs})
+        per_key[key] = selected
+    tasks = sorted({t for selected in per_key.values() for t, _ in selected})
     fig, axes = plt.subplots(len(keys), len(tasks), figsize=(5 * len(tasks), 3.8 * len(keys)), squeeze=False)
     for row, key in zip(axes, keys):
         for ax, task in zip(row, tasks):
