@@ -20,7 +20,7 @@ import logging
 import os
 from pathlib import Path
 
-from torchrl_hcg.utils.grid import parse_vary, plan_grid, run_grid
+from torchrl_hcg.utils.grid import applies_to, parse_vary, plan_grid, run_grid
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
 
 RECIPE = Path(__file__).resolve().parent / "ddpg_hcg.py"
@@ -51,12 +51,14 @@ def main(argv=None) -> int:
     logging.info("grid: %d done, %d skipped (already finished), %d failed",
                  len(result["ok"]), len(result["skipped"]), len(result["failed"]))
     if not args.no_plot:
-        curves = {k: v for k, v in load_runs(args.root).items() if "," not in k[1]}
+        all_runs = load_runs(args.root)
+        curves = {k: v for k, v in all_runs.items() if "," not in k[1]}
         if curves:
             figures = {"figure2_success": plot_curves(curves, Path(args.root) / "figure2_success.png")}
             if vary and "hcg" in args.methods:
-                keys = [k for k in vary if k.split(".")[0] not in ("ebp", "cher")]
-                figures["figure3_ablation"] = plot_ablation(args.root, keys, Path(args.root) / "figure3_ablation.png")
+                keys = [k for k in vary if applies_to(k, "hcg")]
+                figures["figure3_ablation"] = plot_ablation(args.root, keys, Path(args.root) / "figure3_ablation.png",
+                                                            runs=all_runs)
             for out in figures.values():
                 logging.info("figure: %s", out)
             if args.wandb != "disabled":

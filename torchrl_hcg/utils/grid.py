@@ -43,12 +43,19 @@ class GridRun:
         return (self.run_dir / "checkpoint" / "trainer.pt").exists() and (self.run_dir / "config.yaml").exists()
 
 
-def _applies(key: str, kind: str) -> bool:
+METHOD_SECTIONS = ("hcg", "ebp", "cher")
+
+
+def applies_to(key: str, kind: str) -> bool:
+    """Whether a config ``key`` concerns replay ``kind``: ``hcg.*`` keys only ``hcg``,
+    ``ebp.*`` only ``ebp``, ``cher.*`` only ``cher``, any other key every kind.
+
+    Examples:
+        >>> applies_to("hcg.lipschitz", "her"), applies_to("trainer.batch_size", "her")
+        (False, True)
+    """
     section = key.split(".")[0]
     return section not in METHOD_SECTIONS or section == kind
-
-
-METHOD_SECTIONS = ("hcg", "ebp", "cher")
 
 
 def parse_vary(specs: Sequence[str]) -> dict[str, list[str]]:
@@ -94,7 +101,7 @@ def plan_grid(
     variants: list[tuple[str, str, tuple[str, ...]]] = [(m, m, ()) for m in methods]
     for key, values in (vary or {}).items():
         for m in methods:
-            if _applies(key, m):
+            if applies_to(key, m):
                 variants += [(f"{m},{key}={v}", m, (f"{key}={v}",)) for v in values]
     return [
         GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra)
