@@ -195,6 +195,9 @@ def lipschitz_bound(
     return values.amax(dim=-1)
 
 
+BOUND_MODES = ("replace", "max")  # Eq. 6 as written | the bound may only raise the value
+
+
 def hcg_next_value(
     q_policy: Tensor,
     F: Tensor,
@@ -244,7 +247,7 @@ def hcg_next_value(
             )
     if has_neighbours.dtype != torch.bool:
         raise TypeError(f"has_neighbours must be a bool tensor, got {has_neighbours.dtype}.")
-    if mode not in ("replace", "max"):
+    if mode not in BOUND_MODES:
         raise ValueError(f"mode must be 'replace' (Eq. 6) or 'max', got {mode!r}.")
     replaced = (F <= eps2) & has_neighbours
     if mode == "max":

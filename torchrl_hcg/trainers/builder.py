@@ -25,6 +25,7 @@ from torchrl_hcg.data import (
 )
 from torchrl_hcg.envs import GOAL_TASKS, horizon as env_horizon, make_goal_env, make_reward_fn, task_family
 from torchrl_hcg.modules import GOAL_INPUTS, GaussianEpsilonExploration, make_goal_actor_critic
+from torchrl_hcg.objectives.bounds import BOUND_MODES
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
 from torchrl_hcg.objectives.hcg import HCGDDPGLoss
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer, LoopConfig
@@ -107,7 +108,7 @@ def validate_config(cfg: Any) -> None:
     goal_input = _get(cfg, "model.goal_input", "absolute")
     if goal_input not in GOAL_INPUTS:
         raise ValueError(f"Config field model.goal_input={goal_input!r} is unknown; expected one of {list(GOAL_INPUTS)}.")
-    for field, allowed in (("hcg.bound_mode", ("replace", "max")), ("hcg.neighbour_dtype", ("bfloat16", "float32"))):
+    for field, allowed in (("hcg.bound_mode", BOUND_MODES), ("hcg.neighbour_dtype", ("bfloat16", "float32"))):
         value = _get(cfg, field, allowed[0])
         if value not in allowed:
             raise ValueError(f"Config field {field}={value!r} is unknown; expected one of {list(allowed)}.")
