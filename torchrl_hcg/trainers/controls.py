@@ -19,6 +19,7 @@ from tensordict import TensorDictBase
 from torchrl_hcg.envs import make_goal_env
 from torchrl_hcg.envs.goal_env import horizon as task_horizon
 from torchrl_hcg.trainers.builder import EVAL_SEED_OFFSET
+from torchrl_hcg.trainers.ddpg import evaluate_episodes
 
 logger = logging.getLogger(__name__)
 
@@ -48,13 +49,7 @@ def zero_action_successes(
     def zero(td: TensorDictBase) -> TensorDictBase:
         return td.set(env.action_key, torch.zeros(action_shape, dtype=torch.float32))
 
-    out = []
-    for _ in range(epochs):
-        succ = []
-        for _ in range(test_episodes):
-            roll = env.rollout(T, zero, break_when_any_done=True)
-            succ.append(roll.get(("next", "is_success"))[..., -1, :].float().mean().item())
-        out.append(sum(succ) / len(succ))
+    out = [evaluate_episodes(env, zero, T, test_episodes)["eval/success_rate"] for _ in range(epochs)]
     env.close()
     return out
 

@@ -59,6 +59,19 @@ class Counters:
     history: list = field(default_factory=list)
 
 
+@torch.no_grad()
+def evaluate_episodes(env: EnvBase, policy: Callable, horizon: int, episodes: int) -> dict[str, float]:
+    """``episodes`` rollouts of ``policy`` on ``env`` (each from a reset, at most ``horizon``
+    steps); success is read at the last step. Returns ``eval/success_rate`` and
+    ``eval/return``, means over the episodes."""
+    successes, returns = [], []
+    for _ in range(episodes):
+        roll = env.rollout(horizon, policy, break_when_any_done=True)
+        successes.append(roll.get(("next", "is_success"))[..., -1, :].float().mean().item())
+        returns.append(roll.get(("next", "reward")).sum(-2).mean().item())
+    return {"eval/success_rate": float(np.mean(successes)), "eval/return": float(np.mean(returns))}
+
+
 def split_episodes(batch: TensorDictBase, horizon: int) -> TensorDictBase:
     """Reshapes a collector batch into whole episodes ``[n, T]`` and checks the alignment.
 
@@ -225,13 +238,8 @@ class GoalDDPGTrainer:
     @torch.no_grad()
     def evaluate(self) -> dict[str, float]:
         """Deterministic episodes on ``eval_env``; success is read at the last step."""
-        successes, returns = [], []
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            for _ in range(self.config.test_episodes):
-                roll = self.eval_env.rollout(self.horizon, self.policy, break_when_any_done=True)
-                successes.append(roll.get(("next", "is_success"))[..., -1, :].float().mean().item())
-                returns.append(roll.get(("next", "reward")).sum(-2).mean().item())
-        return {"eval/success_rate": float(np.mean(successes)), "eval/return": float(np.mean(returns))}
+            return evaluate_episodes(self.eval_env, self.policy, self.horizon, self.config.test_episodes)
 
     # ------------------------------------------------------------------ loop
     def train(self) -> list[dict]:
