@@ -55,11 +55,16 @@ def _trainer(kind: str, size: int, seed: int, extra: dict):
     return build_trainer(cfg)
 
 
-def _fill(trainer, n_episodes: int) -> None:
+def _extend(trainer, n_episodes: int) -> None:
+    """Writes ``n_episodes`` synthetic FetchPush-sized episodes, 2,000 at a time."""
     rb = trainer.replay_buffer
     for i in range(0, n_episodes, 2000):
         rb.extend(random_walk_episodes(min(2000, n_episodes - i), 50, 25, 3, 4, seed=i))
-    trainer.normalizer.update_from(rb.sample(20_000))
+
+
+def _fill(trainer, n_episodes: int) -> None:
+    _extend(trainer, n_episodes)
+    trainer.normalizer.update_from(trainer.replay_buffer.sample(20_000))
 
 
 def _time_cycle(trainer) -> float:

@@ -23,8 +23,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _synthetic import random_walk_episodes  # noqa: E402
-from hcg_overhead import _cpu, _time_cycle, parse_bench_args  # noqa: E402
+from hcg_overhead import _cpu, _extend, _time_cycle, parse_bench_args  # noqa: E402
 
 from torchrl_hcg.trainers import build_trainer  # noqa: E402
 
@@ -43,10 +42,8 @@ def _make(kind: str, size: int):
 def _fill(trainer, n_episodes: int) -> None:
     """The buffer, then normaliser statistics from its first 400 stored episodes (not
     through ``rb.sample``, whose CHER selection over 20k draws would be the thing timed)."""
-    rb = trainer.replay_buffer
-    for i in range(0, n_episodes, 2000):
-        rb.extend(random_walk_episodes(min(2000, n_episodes - i), 50, 25, 3, 4, seed=i))
-    trainer.normalizer.update_from(rb.storage[:400].reshape(-1))
+    _extend(trainer, n_episodes)
+    trainer.normalizer.update_from(trainer.replay_buffer.storage[:400].reshape(-1))
 
 
 def _time_sample(trainer, n: int = 20) -> float:
