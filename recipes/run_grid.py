@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--vary", nargs="*", default=[], metavar="KEY=V1,V2", help="one-at-a-time ablation values")
+    ap.add_argument("--order", default="seeds", choices=["seeds", "methods"],
+                    help="seeds: every method at seed 0 first, then seed 1, ... (a stopped grid stays comparable)")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
@@ -44,7 +46,7 @@ def main(argv=None) -> int:
         vary = parse_vary(args.vary)
     except ValueError as err:
         ap.error(str(err))
-    runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary)
+    runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order)
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))
     result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs)

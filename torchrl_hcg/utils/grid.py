@@ -81,6 +81,7 @@ def plan_grid(
     methods: Sequence[str],
     seeds: Sequence[int],
     vary: Mapping[str, Sequence[str]] | None = None,
+    order: str = "seeds",
 ) -> list[GridRun]:
     """Every run of the grid, laid out as ``root/<task>/<method>/seed<k>`` (what
     :func:`~torchrl_hcg.utils.plotting.load_runs` reads).
@@ -90,23 +91,32 @@ def plan_grid(
     ``cher.*`` to ``cher``, any other key to every method) gets a variant run in
     ``root/<task>/<method>,<key>=<value>/seed<k>``, next to the method's default run.
 
+    ``order="seeds"`` (default) lists every method variant at the first seed before any
+    run at the next seed, so a grid stopped part way holds a like-for-like comparison
+    at the seeds it reached; ``order="methods"`` lists all seeds of a method together.
+
     Examples:
-        >>> [r.run_dir.as_posix() for r in plan_grid("g", ["T"], ["her"], [0, 1])]
-        ['g/T/her/seed0', 'g/T/her/seed1']
+        >>> [r.run_dir.as_posix() for r in plan_grid("g", ["T"], ["her", "hcg"], [0, 1])]
+        ['g/T/her/seed0', 'g/T/hcg/seed0', 'g/T/her/seed1', 'g/T/hcg/seed1']
+        >>> [r.run_dir.as_posix() for r in plan_grid("g", ["T"], ["her", "hcg"], [0, 1], order="methods")]
+        ['g/T/her/seed0', 'g/T/her/seed1', 'g/T/hcg/seed0', 'g/T/hcg/seed1']
         >>> [(r.method, r.kind, r.overrides) for r in plan_grid("g", ["T"], ["her", "hcg"], [0],
         ...                                                     vary={"hcg.lipschitz": ["1"]})]
         [('her', 'her', ()), ('hcg', 'hcg', ()), ('hcg,hcg.lipschitz=1', 'hcg', ('hcg.lipschitz=1',))]
     """
+    if order not in ("seeds", "methods"):
+        raise ValueError(f"plan_grid order must be 'seeds' or 'methods', got {order!r}")
     root = Path(root)
     variants: list[tuple[str, str, tuple[str, ...]]] = [(m, m, ()) for m in methods]
     for key, values in (vary or {}).items():
         for m in methods:
             if applies_to(key, m):
                 variants += [(f"{m},{key}={v}", m, (f"{key}={v}",)) for v in values]
-    return [
-        GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra)
-        for t in tasks for label, kind, extra in variants for s in seeds
-    ]
+    if order == "seeds":
+        cells = [(t, v, s) for t in tasks for s in seeds for v in variants]
+    else:
+        cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
+    return [GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra) for t, (label, kind, extra), s in cells]
 
 
 def _quote(path: os.PathLike | str) -> str:
