@@ -114,6 +114,17 @@ def test_seeded_buffer_is_deterministic():
     assert not torch.equal(batches[0]["index"], batches[2]["index"])
 
 
+def test_own_generator_makes_draws_reproducible_outside_a_buffer():
+    draws = []
+    for seed in (5, 5, 6):
+        torch.manual_seed(123)  # the global generator must not matter
+        sampler = HERSampler("future", generator=torch.Generator().manual_seed(seed))
+        ep, t = sampler.draw_transitions(7, T, 256)
+        draws.append((ep, t, sampler.draw_goal_times(ep, t, 7, T)[1]))
+    assert all(torch.equal(a, b) for a, b in zip(draws[0], draws[1]))
+    assert not torch.equal(draws[0][2], draws[2][2])
+
+
 def test_bad_inputs():
     with pytest.raises(ValueError, match="strategy must be one of"):
         HERSampler("futur")

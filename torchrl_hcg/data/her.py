@@ -96,6 +96,9 @@ class HERSampler(Sampler):
         achieved_goal_key: the post-step achieved goal stored per transition.
         goal_key: info key of the hindsight goals.
         mask_key: info key of the relabelling mask.
+        generator: the ``torch.Generator`` of every draw. ``None`` (default) uses the one a
+            TorchRL ``ReplayBuffer`` hands its sampler (its ``generator=``), or torch's
+            global one; pass one to draw reproducibly outside a buffer.
 
     Examples:
         >>> import torch
@@ -119,6 +122,7 @@ class HERSampler(Sampler):
         achieved_goal_key: NestedKey = ("next", "achieved_goal"),
         goal_key: str = "her_goal",
         mask_key: str = "her_mask",
+        generator: torch.Generator | None = None,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"HER strategy must be one of {STRATEGIES}, got {strategy!r}.")
@@ -131,7 +135,7 @@ class HERSampler(Sampler):
         self.goal_key = goal_key
         self.mask_key = mask_key
         self.last_draw: dict[str, torch.Tensor] | None = None
-        self._rng: torch.Generator | None = None
+        self._rng: torch.Generator | None = generator  # the attribute TorchRL's ReplayBuffer sets
 
     # ------------------------------------------------------------------ drawing
     def _generator(self) -> torch.Generator | None:

@@ -129,8 +129,7 @@ class ReplayNeighbourIndex:
             return
         m = min(self.max_points, n_eps * T * 2)
         # the same uniform transitions and HER-future goal times as the replay sampler
-        draws = HERSampler("future", achieved_goal_key=self.achieved_goal_key)
-        draws._rng = self.generator
+        draws = HERSampler("future", achieved_goal_key=self.achieved_goal_key, generator=self.generator)
         ep, t = draws.draw_transitions(n_eps, T, m)
         idx = (ep, t)
         data = TensorDict({k: read_storage(storage, k, idx) for k in PAYLOAD_KEYS}, [m])
