@@ -9,31 +9,16 @@ Runs are read from ``ROOT/<task>/<method>/<seed>/metrics.jsonl`` (the layout the
 writes with ``logger.run_dir=ROOT/<task>/<method>/seed<k>``; ablation variants are the
 ``<method>,<key>=<value>`` folders ``recipes/run_grid.py --vary`` writes). The figures are
 also logged to an offline wandb run in ``ROOT/figures`` (``--wandb disabled`` to skip).
-Prints the table of median success at each step budget and the area under the median curve.
+Prints the table of median success at each step budget and the area under the median curve
+to each budget (``torchrl_hcg.utils.tables.budget_table``).
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-import numpy as np
-
-from torchrl_hcg.utils.plotting import curve_stats, load_runs, log_figures, plot_ablation, plot_curves
-
-
-def table(runs, budgets, max_steps=None) -> list[str]:
-    lines = ["| task | method | seeds | " + " | ".join(f"{b / 1000:g}k" for b in budgets) + " | AUC (mean success) |",
-             "|---|---|---|" + "---|" * len(budgets) + "---|"]
-    for (task, method), seeds in sorted(runs.items()):
-        xs, med, std, _ = curve_stats(seeds, max_x=max_steps)
-        cells = []
-        for b in budgets:
-            hit = np.nonzero(xs == b)[0]
-            cells.append(f"{med[hit[0]]:.2f} ± {std[hit[0]]:.2f}" if len(hit) else "–")
-        auc = float(np.mean(med)) if len(med) else float("nan")
-        lines.append(f"| {task} | {method} | {len(seeds)} | " + " | ".join(cells)
-                     + f" | {auc:.3f} (to {int(xs[-1]) if len(xs) else 0} steps) |")
-    return lines
+from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
+from torchrl_hcg.utils.tables import budget_table
 
 
 def main(argv=None) -> int:
@@ -56,7 +41,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"no runs found under {args.root} (expected <task>/<method>/<seed>/metrics.jsonl)")
     figures = {"figure2_success": plot_curves(runs, args.out, max_x=args.max_steps)}
     print(f"wrote {args.out}")
-    print("\n".join(table(runs, args.budgets, args.max_steps)))
+    print("\n".join(budget_table(runs, args.budgets, max_steps=args.max_steps)))
     if args.ablation:
         out = Path(args.ablation_out or Path(args.out).with_name(Path(args.out).stem + "_ablation.png"))
         try:
@@ -67,7 +52,7 @@ def main(argv=None) -> int:
         print(f"wrote {out}")
         for key in args.ablation:
             variants = {k: v for k, v in all_runs.items() if k[1].startswith(f"hcg,{key}=")}
-            print("\n".join(table(variants, args.budgets, args.max_steps)[2:]))
+            print("\n".join(budget_table(variants, args.budgets, max_steps=args.max_steps)[2:]))
     if args.wandb != "disabled":
         d = log_figures(Path(args.root) / "figures", figures, wandb_mode=args.wandb)
         print(f"figures logged to wandb ({args.wandb}) in {d}")

@@ -1,0 +1,70 @@
+"""The methods × tasks table: success at fixed env-step budgets and the area under the curve."""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from torchrl_hcg.utils.plotting import curve_stats
+
+__all__ = ["budget_table"]
+
+
+def _reached(rows: Sequence[dict], budget: float, x: str, y: str) -> bool:
+    return any(r.get(y) is not None and r[x] >= budget for r in rows)
+
+
+def budget_table(
+    runs: Mapping[tuple[str, str], Sequence[Sequence[dict]]],
+    budgets: Sequence[float],
+    *,
+    max_steps: float | None = None,
+    x: str = "env_steps",
+    y: str = "eval/success_rate",
+) -> list[str]:
+    """Markdown table rows: per ``(task, method)``, the median ± std success over seeds at
+    each budget, the area under the median curve up to each budget, and the AUC over all
+    steps every seed reached.
+
+    Runs of one grid can be cut short at different points, so each budget is computed
+    from the seeds that reached it; a cell from fewer seeds than the row has says how
+    many (``(2/3)``), and a budget no seed reached is ``–``. The AUC to a budget ``b`` is
+    the mean of the median curve over the evaluations at steps ``≤ b`` that those seeds
+    share, i.e. the area under the curve divided by its length, in success units.
+
+    Args:
+        runs: ``{(task, method): [rows of seed 0, rows of seed 1, ...]}``, each row a
+            metrics dict (what :func:`~torchrl_hcg.utils.plotting.load_runs` returns).
+        budgets: env-step budgets (values of ``x``) to report.
+        max_steps: ignore evaluations after this many steps.
+
+    Examples:
+        >>> rows = lambda *v: [{"env_steps": 1000 * (i + 1), "eval/success_rate": s} for i, s in enumerate(v)]
+        >>> runs = {("T", "her"): [rows(0.0, 0.4, 0.8), rows(0.2, 0.6)]}
+        >>> for line in budget_table(runs, [2000, 3000]): print(line)
+        | task | method | seeds | 2k | 3k | AUC to 2k | AUC to 3k | AUC (to last common step) |
+        |---|---|---|---|---|---|---|---|
+        | T | her | 2 | 0.50 ± 0.10 | 0.80 ± 0.00 (1/2) | 0.300 | 0.400 (1/2) | 0.300 (to 2000) |
+    """
+    head = [f"{b / 1000:g}k" for b in budgets]
+    lines = ["| task | method | seeds | " + " | ".join(head + [f"AUC to {h}" for h in head])
+             + (" | " if head else "") + "AUC (to last common step) |",
+             "|---|---|---|" + "---|" * (2 * len(budgets) + 1)]
+    for (task, method), seeds in sorted(runs.items()):
+        n = len(seeds)
+        success, auc = [], []
+        for b in budgets:
+            if max_steps is not None and b > max_steps:
+                success.append("–")
+                auc.append("–")
+                continue
+            reached = [rows for rows in seeds if _reached(rows, b, x, y)]
+            note = "" if len(reached) == n else f" ({len(reached)}/{n})"
+            xs, med, std, _ = curve_stats(reached, x=x, y=y, max_x=b) if reached else (np.zeros(0),) * 3 + (None,)
+            hit = np.nonzero(xs == b)[0]
+            success.append(f"{med[hit[0]]:.2f} ± {std[hit[0]]:.2f}{note}" if len(hit) else "–")
+            auc.append(f"{float(np.mean(med)):.3f}{note}" if len(hit) else "–")
+        xs, med, _, _ = curve_stats(seeds, x=x, y=y, max_x=max_steps)
+        last = f"{float(np.mean(med)):.3f} (to {int(xs[-1])})" if len(xs) else "–"
+        lines.append(f"| {task} | {method} | {n} | " + " | ".join(success + auc + [last]) + " |")
+    return lines
