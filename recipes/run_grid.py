@@ -20,7 +20,7 @@ import logging
 import os
 from pathlib import Path
 
-from torchrl_hcg.utils.grid import applies_to, parse_vary, plan_grid, run_grid
+from torchrl_hcg.utils.grid import applies_to, grid_status, parse_vary, plan_grid, run_grid
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
 
 RECIPE = Path(__file__).resolve().parent / "ddpg_hcg.py"
@@ -36,6 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--vary", nargs="*", default=[], metavar="KEY=V1,V2", help="one-at-a-time ablation values")
     ap.add_argument("--order", default="seeds", choices=["seeds", "methods"],
                     help="seeds: every method at seed 0 first, then seed 1, ... (a stopped grid stays comparable)")
+    ap.add_argument("--status", action="store_true",
+                    help="print each run's state (done/partial/started/todo, steps, success) and exit")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
@@ -47,6 +49,9 @@ def main(argv=None) -> int:
     except ValueError as err:
         ap.error(str(err))
     runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order)
+    if args.status:
+        print("\n".join(grid_status(runs)))
+        return 0
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))
     result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs)

@@ -77,3 +77,27 @@ def test_vary_spec_errors():
         parse_vary(["hcg.lipschitz"])
     with pytest.raises(ValueError, match="got 'hcg.lipschitz='"):
         parse_vary(["hcg.lipschitz="])
+
+
+def test_grid_status_states(tmp_path):
+    from torchrl_hcg.utils.grid import grid_status
+
+    runs = plan_grid(tmp_path, ["T"], ["her", "hcg"], [0, 1])
+    done, partial, started, _ = runs
+    for r in (done, partial, started):
+        r.run_dir.mkdir(parents=True)
+    (done.run_dir / "DONE.json").write_text("{}")
+    (partial.run_dir / "checkpoint").mkdir()
+    (partial.run_dir / "checkpoint" / "trainer.pt").write_bytes(b"")
+    (partial.run_dir / "config.yaml").write_text("seed: 0\n")
+    (partial.run_dir / "metrics.jsonl").write_text(
+        json.dumps({"env_steps": 20000.0, "eval/success_rate": 0.25, "wall_time": 90.0}) + "\n"
+        + '{"env_steps": 3')  # a line being written: ignored
+    lines = grid_status(runs)
+    assert lines[0].split() == ["run", "state", "env", "steps", "success", "wall", "min"]
+    assert [line.split() for line in lines[1:]] == [
+        ["T/her/seed0", "done", "-", "-", "-"],
+        ["T/hcg/seed0", "partial", "20,000", "0.25", "1.5"],
+        ["T/her/seed1", "started", "-", "-", "-"],
+        ["T/hcg/seed1", "todo", "-", "-", "-"],
+    ]

@@ -119,6 +119,44 @@ def plan_grid(
     return [GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra) for t, (label, kind, extra), s in cells]
 
 
+def _last_row(run_dir: Path) -> dict | None:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return None
+    last = None
+    for line in path.read_text().splitlines():
+        try:
+            last = json.loads(line)
+        except json.JSONDecodeError:  # a line being written right now
+            break
+    return last
+
+
+def grid_status(runs: Sequence[GridRun]) -> list[str]:
+    """One line per run: ``done``, ``partial`` (a checkpoint to resume from), ``started``
+    (a folder, no checkpoint yet) or ``todo``, with its last logged env steps, evaluation
+    success and wall-clock, for watching a long grid (``run_grid.py --status``).
+
+    Examples:
+        >>> import tempfile
+        >>> root = tempfile.mkdtemp()
+        >>> for line in grid_status(plan_grid(root, ["T"], ["her"], [0])): print(line)
+        run         state     env steps  success  wall min
+        T/her/seed0 todo              -        -         -
+    """
+    names = [f"{run.task}/{run.method}/seed{run.seed}" for run in runs]
+    w = max([3, *map(len, names)])
+    lines = [f"{'run':<{w}} {'state':<8} {'env steps':>10} {'success':>8} {'wall min':>9}"]
+    for run, name in zip(runs, names):
+        row = _last_row(run.run_dir) or {}
+        state = "done" if run.done else "partial" if run.resumable else "started" if run.run_dir.exists() else "todo"
+        steps = f"{int(row['env_steps']):,}" if "env_steps" in row else "-"
+        success = f"{row['eval/success_rate']:.2f}" if row.get("eval/success_rate") is not None else "-"
+        wall = f"{row['wall_time'] / 60:.1f}" if "wall_time" in row else "-"
+        lines.append(f"{name:<{w}} {state:<8} {steps:>10} {success:>8} {wall:>9}")
+    return lines
+
+
 def _quote(path: os.PathLike | str) -> str:
     """A path as a quoted hydra override value (variant folders hold ``,`` and ``=``)."""
     return "'" + str(path).replace("\\", "\\\\").replace("'", "\\'") + "'"
