@@ -43,7 +43,7 @@ def test_plot_results_script_figure3_and_table(tmp_path):
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "f2.png").exists() and (tmp_path / "f2_ablation.png").exists()
     lines = out.stdout.splitlines()
-    assert "| T | hcg | 2 | 0.50 ± 0.00 | 0.300 | 0.300 (to 2000) |" in lines  # Figure 2 rows: no variants
-    assert "| T | hcg,hcg.lipschitz=1 | 2 | 0.90 ± 0.00 | 0.450 | 0.450 (to 2000) |" in lines
+    assert "| T | hcg | 2 | 0.50 ± 0.00 | 0.300 | 0.300 (to 2000) | – |" in lines  # Figure 2 rows: no variants
+    assert "| T | hcg,hcg.lipschitz=1 | 2 | 0.90 ± 0.00 | 0.450 | 0.450 (to 2000) | – |" in lines
     runs = __import__("torchrl_hcg.utils.plotting", fromlist=["ablation_runs"]).ablation_runs(tmp_path, "hcg.lipschitz")
     assert [m for _, m in runs] == ["hcg lipschitz=1", "hcg lipschitz=5.0 (default)", "hcg lipschitz=20", "her"]

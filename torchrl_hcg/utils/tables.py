@@ -23,8 +23,9 @@ def budget_table(
     y: str = "eval/success_rate",
 ) -> list[str]:
     """Markdown table rows: per ``(task, method)``, the median ± std success over seeds at
-    each budget, the area under the median curve up to each budget, and the AUC over all
-    steps every seed reached.
+    each budget, the area under the median curve up to each budget, the AUC over all
+    steps every seed reached, and each seed's wall-clock minutes and env steps at its last
+    row (``wall_time``, when logged).
 
     Runs of one grid can be cut short at different points, so each budget is computed
     from the seeds that reached it; a cell from fewer seeds than the row has says how
@@ -42,14 +43,14 @@ def budget_table(
         >>> rows = lambda *v: [{"env_steps": 1000 * (i + 1), "eval/success_rate": s} for i, s in enumerate(v)]
         >>> runs = {("T", "her"): [rows(0.0, 0.4, 0.8), rows(0.2, 0.6)]}
         >>> for line in budget_table(runs, [2000, 3000]): print(line)
-        | task | method | seeds | 2k | 3k | AUC to 2k | AUC to 3k | AUC (to last common step) |
-        |---|---|---|---|---|---|---|---|
-        | T | her | 2 | 0.50 ± 0.10 | 0.80 ± 0.00 (1/2) | 0.300 | 0.400 (1/2) | 0.300 (to 2000) |
+        | task | method | seeds | 2k | 3k | AUC to 2k | AUC to 3k | AUC (to last common step) | wall min (steps) per seed |
+        |---|---|---|---|---|---|---|---|---|
+        | T | her | 2 | 0.50 ± 0.10 | 0.80 ± 0.00 (1/2) | 0.300 | 0.400 (1/2) | 0.300 (to 2000) | – |
     """
     head = [f"{b / 1000:g}k" for b in budgets]
     lines = ["| task | method | seeds | " + " | ".join(head + [f"AUC to {h}" for h in head])
-             + (" | " if head else "") + "AUC (to last common step) |",
-             "|---|---|---|" + "---|" * (2 * len(budgets) + 1)]
+             + (" | " if head else "") + "AUC (to last common step) | wall min (steps) per seed |",
+             "|---|---|---|" + "---|" * (2 * len(budgets) + 2)]
     for (task, method), seeds in sorted(runs.items()):
         n = len(seeds)
         success, auc = [], []
@@ -66,5 +67,7 @@ def budget_table(
             auc.append(f"{float(np.mean(med)):.3f}{note}" if len(hit) else "–")
         xs, med, _, _ = curve_stats(seeds, x=x, y=y, max_x=max_steps)
         last = f"{float(np.mean(med)):.3f} (to {int(xs[-1])})" if len(xs) else "–"
-        lines.append(f"| {task} | {method} | {n} | " + " | ".join(success + auc + [last]) + " |")
+        walls = [(rows[-1]["wall_time"] / 60, rows[-1].get(x, 0)) for rows in seeds if rows and "wall_time" in rows[-1]]
+        wall = ", ".join(f"{m:.1f} ({s / 1000:g}k)" for m, s in walls) or "–"
+        lines.append(f"| {task} | {method} | {n} | " + " | ".join(success + auc + [last, wall]) + " |")
     return lines
