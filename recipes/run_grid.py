@@ -20,7 +20,7 @@ import logging
 import os
 from pathlib import Path
 
-from torchrl_hcg.utils.grid import applies_to, grid_status, parse_vary, plan_grid, run_grid
+from torchrl_hcg.utils.grid import ORDERS, applies_to, grid_status, parse_vary, plan_grid, run_grid
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
 
 RECIPE = Path(__file__).resolve().parent / "ddpg_hcg.py"
@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--vary", nargs="*", default=[], metavar="KEY=V1,V2", help="one-at-a-time ablation values")
-    ap.add_argument("--order", default="seeds", choices=["seeds", "methods"],
+    ap.add_argument("--order", default=ORDERS[0], choices=ORDERS,
                     help="seeds: every method at seed 0 first, then seed 1, ... (a stopped grid stays comparable)")
     ap.add_argument("--status", action="store_true",
                     help="print each run's state (done/partial/started/todo, steps, success) and exit")

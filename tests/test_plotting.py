@@ -47,3 +47,11 @@ def test_plot_results_script_figure3_and_table(tmp_path):
     assert "| T | hcg,hcg.lipschitz=1 | 2 | 0.90 ± 0.00 | 0.450 | 0.450 (to 2000) | – |" in lines
     runs = __import__("torchrl_hcg.utils.plotting", fromlist=["ablation_runs"]).ablation_runs(tmp_path, "hcg.lipschitz")
     assert [m for _, m in runs] == ["hcg lipschitz=1", "hcg lipschitz=5.0 (default)", "hcg lipschitz=20", "her"]
+
+
+def test_load_runs_leaves_out_a_line_being_written(tmp_path):
+    _write(tmp_path, "T", "her", 0, [0.1, 0.3])
+    path = tmp_path / "T" / "her" / "seed0" / "metrics.jsonl"
+    path.write_text(path.read_text() + '{"env_steps": 30')  # a run in progress, mid-write
+    rows = load_runs(tmp_path)[("T", "her")][0]
+    assert [r["eval/success_rate"] for r in rows] == [0.1, 0.3]

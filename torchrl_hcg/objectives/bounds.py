@@ -198,6 +198,13 @@ def lipschitz_bound(
 BOUND_MODES = ("replace", "max")  # Eq. 6 as written | the bound may only raise the value
 
 
+def check_bound_mode(mode: str, name: str = "mode") -> str:
+    """``mode`` if it is one of :data:`BOUND_MODES`, else a ``ValueError`` naming it."""
+    if mode not in BOUND_MODES:
+        raise ValueError(f"{name} must be 'replace' (Eq. 6) or 'max', got {mode!r}.")
+    return mode
+
+
 def hcg_next_value(
     q_policy: Tensor,
     F: Tensor,
@@ -247,8 +254,7 @@ def hcg_next_value(
             )
     if has_neighbours.dtype != torch.bool:
         raise TypeError(f"has_neighbours must be a bool tensor, got {has_neighbours.dtype}.")
-    if mode not in BOUND_MODES:
-        raise ValueError(f"mode must be 'replace' (Eq. 6) or 'max', got {mode!r}.")
+    check_bound_mode(mode)
     replaced = (F <= eps2) & has_neighbours
     if mode == "max":
         replaced = replaced & (bound > q_policy)

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from torchrl_hcg.objectives.bounds import BOUND_MODES, hcg_next_value, likelihood, lipschitz_bound
+from torchrl_hcg.objectives.bounds import check_bound_mode, hcg_next_value, likelihood, lipschitz_bound
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
 
 if TYPE_CHECKING:  # the data package imports objectives.bounds
@@ -90,9 +90,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
         self.__dict__["index"] = index
         self.lipschitz = float(lipschitz)
         self.eps2 = float(eps2)
-        if bound_mode not in BOUND_MODES:
-            raise ValueError(f"bound_mode must be 'replace' (Eq. 6) or 'max', got {bound_mode!r}.")
-        self.bound_mode = bound_mode
+        self.bound_mode = check_bound_mode(bound_mode, "bound_mode")
         self.use_bound = use_bound
         self.neighbour_dtype = neighbour_dtype
         self._cache_version = -1

@@ -12,9 +12,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
+from torchrl_hcg.utils.plotting import read_metrics
+
 logger = logging.getLogger(__name__)
 
 DONE = "DONE.json"
+ORDERS = ("seeds", "methods")  # plan_grid: seed by seed (every method at a seed first) | method by method
 
 
 @dataclass(frozen=True)
@@ -104,8 +107,8 @@ def plan_grid(
         ...                                                     vary={"hcg.lipschitz": ["1"]})]
         [('her', 'her', ()), ('hcg', 'hcg', ()), ('hcg,hcg.lipschitz=1', 'hcg', ('hcg.lipschitz=1',))]
     """
-    if order not in ("seeds", "methods"):
-        raise ValueError(f"plan_grid order must be 'seeds' or 'methods', got {order!r}")
+    if order not in ORDERS:
+        raise ValueError(f"plan_grid order must be one of {ORDERS}, got {order!r}")
     root = Path(root)
     variants: list[tuple[str, str, tuple[str, ...]]] = [(m, m, ()) for m in methods]
     for key, values in (vary or {}).items():
@@ -117,19 +120,6 @@ def plan_grid(
     else:
         cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
     return [GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra) for t, (label, kind, extra), s in cells]
-
-
-def _last_row(run_dir: Path) -> dict | None:
-    path = run_dir / "metrics.jsonl"
-    if not path.exists():
-        return None
-    last = None
-    for line in path.read_text().splitlines():
-        try:
-            last = json.loads(line)
-        except json.JSONDecodeError:  # a line being written right now
-            break
-    return last
 
 
 def grid_status(runs: Sequence[GridRun]) -> list[str]:
@@ -148,7 +138,9 @@ def grid_status(runs: Sequence[GridRun]) -> list[str]:
     w = max([3, *map(len, names)])
     lines = [f"{'run':<{w}} {'state':<8} {'env steps':>10} {'success':>8} {'wall min':>9}"]
     for run, name in zip(runs, names):
-        row = _last_row(run.run_dir) or {}
+        path = run.run_dir / "metrics.jsonl"
+        rows = read_metrics(path) if path.exists() else []
+        row = rows[-1] if rows else {}
         state = "done" if run.done else "partial" if run.resumable else "started" if run.run_dir.exists() else "todo"
         steps = f"{int(row['env_steps']):,}" if "env_steps" in row else "-"
         success = f"{row['eval/success_rate']:.2f}" if row.get("eval/success_rate") is not None else "-"

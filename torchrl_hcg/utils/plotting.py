@@ -40,14 +40,28 @@ def plot_success(rows: Sequence[dict], path: str | os.PathLike, *, x: str = "env
     return path
 
 
-def load_runs(root: str | os.PathLike) -> dict[tuple[str, str], list[list[dict]]]:
-    """Reads ``root/<task>/<method>/<seed>/metrics.jsonl`` into ``{(task, method): [rows per seed]}``."""
+def read_metrics(path: str | os.PathLike) -> list[dict]:
+    """The rows of one run's ``metrics.jsonl``, up to a last line still being written
+    (a run in progress), which is left out."""
     import json
 
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return rows
+
+
+def load_runs(root: str | os.PathLike) -> dict[tuple[str, str], list[list[dict]]]:
+    """Reads ``root/<task>/<method>/<seed>/metrics.jsonl`` into ``{(task, method): [rows per seed]}``."""
     runs: dict[tuple[str, str], list[list[dict]]] = {}
     for path in sorted(Path(root).glob("*/*/*/metrics.jsonl")):
         task, method = path.parts[-4], path.parts[-3]
-        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        rows = read_metrics(path)
         if rows:
             runs.setdefault((task, method), []).append(rows)
     return runs

@@ -61,7 +61,7 @@ def budget_table(
                 continue
             reached = [rows for rows in seeds if _reached(rows, b, x, y)]
             note = "" if len(reached) == n else f" ({len(reached)}/{n})"
-            xs, med, std, _ = curve_stats(reached, x=x, y=y, max_x=b) if reached else (np.zeros(0),) * 3 + (None,)
+            xs, med, std, _ = curve_stats(reached, x=x, y=y, max_x=b)
             hit = np.nonzero(xs == b)[0]
             success.append(f"{med[hit[0]]:.2f} ± {std[hit[0]]:.2f}{note}" if len(hit) else "–")
             auc.append(f"{float(np.mean(med)):.3f}{note}" if len(hit) else "–")
