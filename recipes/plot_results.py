@@ -4,6 +4,8 @@ a folder of runs, plus the table of success at fixed budgets.
     python recipes/plot_results.py runs/results docs/fig2_success.png [--max-steps 100000]
     python recipes/plot_results.py runs/ablation docs/fig2_pointmass.png \\
         --ablation hcg.lipschitz hcg.num_clusters --ablation-out docs/fig3_ablation.png
+    python recipes/plot_results.py runs/results_w2 docs/fig2_fetchpush_methods.png \\
+        --metrics hcg/entropy_p_he hcg/entropy_p_skewed --metrics-out docs/hcg_curriculum.png
 
 Runs are read from ``ROOT/<task>/<method>/<seed>/metrics.jsonl`` (the layout the recipe
 writes with ``logger.run_dir=ROOT/<task>/<method>/seed<k>``; ablation variants are the
@@ -17,7 +19,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
+from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves, plot_metrics
 from torchrl_hcg.utils.tables import budget_table
 
 
@@ -31,6 +33,9 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="*", default=None, help="Figure 2 methods (default: all but ablation variants)")
     ap.add_argument("--ablation", nargs="*", default=[], help="keys of Figure 3, e.g. hcg.lipschitz hcg.num_clusters")
     ap.add_argument("--ablation-out", default=None, help="Figure 3 PNG (default: OUT with _ablation)")
+    ap.add_argument("--metrics", nargs="*", default=[],
+                    help="also plot these logged metrics per method, e.g. hcg/entropy_p_he train/td_error")
+    ap.add_argument("--metrics-out", default=None, help="metrics PNG (default: OUT with _metrics)")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"])
     args = ap.parse_args(argv)
     all_runs = load_runs(args.root)
@@ -53,6 +58,13 @@ def main(argv=None) -> int:
         for key in args.ablation:
             variants = {k: v for k, v in all_runs.items() if k[1].startswith(f"hcg,{key}=")}
             print("\n".join(budget_table(variants, args.budgets, max_steps=args.max_steps)[2:]))
+    if args.metrics:
+        out = Path(args.metrics_out or Path(args.out).with_name(Path(args.out).stem + "_metrics.png"))
+        try:
+            figures["metrics"] = plot_metrics(runs, args.metrics, out, max_x=args.max_steps)
+        except ValueError as err:
+            raise SystemExit(str(err))
+        print(f"wrote {out}")
     if args.wandb != "disabled":
         d = log_figures(Path(args.root) / "figures", figures, wandb_mode=args.wandb)
         print(f"figures logged to wandb ({args.wandb}) in {d}")

@@ -55,3 +55,52 @@ def test_load_runs_leaves_out_a_line_being_written(tmp_path):
     path.write_text(path.read_text() + '{"env_steps": 30')  # a run in progress, mid-write
     rows = load_runs(tmp_path)[("T", "her")][0]
     assert [r["eval/success_rate"] for r in rows] == [0.1, 0.3]
+
+
+def test_plot_metrics_only_methods_that_log_the_key(tmp_path):
+    import pytest
+
+    from torchrl_hcg.utils.plotting import plot_metrics
+
+    her = [{"env_steps": 1000 * i, "eval/success_rate": 0.1 * i, "train/td_error": 0.5 / i} for i in (1, 2, 3)]
+    hcg = [{**r, "hcg/entropy_p_he": 3.0 + 0.1 * i} for i, r in enumerate(her)]
+    runs = {("T", "her"): [her, her], ("T", "hcg"): [hcg]}
+    out = plot_metrics(runs, ["train/td_error", "hcg/entropy_p_he"], tmp_path / "m.png")
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match=r"hcg/entropy_p_ve.*logged keys: \[.*'hcg/entropy_p_he'"):
+        plot_metrics(runs, ["hcg/entropy_p_ve"], tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_panel_draws_only_methods_with_the_key():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_hcg.utils.plotting import _panel
+
+    her = [{"env_steps": 1000, "eval/success_rate": 0.0}, {"env_steps": 2000, "eval/success_rate": 0.5}]
+    hcg = [{**r, "hcg/x": 1.0 + i} for i, r in enumerate(her)]
+    fig, ax = plt.subplots()
+    drawn = _panel(ax, [("her", [her]), ("hcg", [hcg, hcg])], x="env_steps", y="hcg/x", max_x=None, title="",
+                   ylabel="hcg/x", ylim=None)
+    assert drawn == 1
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["hcg (2 seeds)"]
+    assert ax.lines[0].get_ydata().tolist() == [1.0, 2.0]
+    plt.close(fig)
+
+
+def test_plot_results_script_metrics(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    _write(tmp_path, "T", "her", 0, [0.0, 0.2])
+    script = Path(__file__).resolve().parents[1] / "recipes" / "plot_results.py"
+    base = [sys.executable, str(script), str(tmp_path), str(tmp_path / "f2.png"), "--budgets", "2000", "--wandb", "disabled"]
+    ok = subprocess.run(base + ["--metrics", "eval/success_rate"], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    assert (tmp_path / "f2_metrics.png").exists()
+    bad = subprocess.run(base + ["--metrics", "hcg/entropy_p_he"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "hcg/entropy_p_he" in bad.stderr and "eval/success_rate" in bad.stderr

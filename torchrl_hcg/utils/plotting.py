@@ -80,19 +80,29 @@ def curve_stats(seeds: Sequence[Sequence[dict]], *, x: str = "env_steps", y: str
     return xs, np.median(table, 0) if len(xs) else xs, table.std(0) if len(xs) else xs, table
 
 
-def _panel(ax, curves, *, x: str, y: str, max_x: float | None, title: str) -> None:
+def _panel(ax, curves, *, x: str, y: str, max_x: float | None, title: str,
+           ylabel: str = "median success rate", ylim: tuple[float, float] | None = (-0.02, 1.02)) -> int:
+    drawn = 0
     for label, seeds in curves:
+        seeds = [rows for rows in seeds if any(r.get(y) is not None for r in rows)]
         xs, med, std, _ = curve_stats(seeds, x=x, y=y, max_x=max_x)
         if not len(xs):
             continue
         line, = ax.plot(xs, med, label=f"{label} ({len(seeds)} seeds)")
         ax.fill_between(xs, med - std, med + std, color=line.get_color(), alpha=0.2)
+        drawn += 1
+    from matplotlib.ticker import EngFormatter
+
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 100k, not 100000 (labels overlap)
     ax.set_title(title)
     ax.set_xlabel(x.replace("_", " "))
-    ax.set_ylabel("median success rate")
-    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel(ylabel)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
+    if drawn:
+        ax.legend(loc="upper left", fontsize=8)
+    return drawn
 
 
 def _save(fig, path) -> Path:
@@ -135,6 +145,47 @@ def plot_curves(
     for ax, task in zip(axes[0], tasks):
         curves = [(method, seeds) for (t, method), seeds in runs.items() if t == task]
         _panel(ax, curves, x=x, y=y, max_x=max_x, title=task + title_suffix)
+    return _save(fig, path)
+
+
+def plot_metrics(
+    runs: dict[tuple[str, str], list[list[dict]]],
+    keys: Sequence[str],
+    path: str | os.PathLike,
+    *,
+    x: str = "env_steps",
+    max_x: float | None = None,
+) -> Path:
+    """Any logged metrics against env steps: one row of panels per key, one column per
+    task, one line per method with its median over seeds and a one-std band. Methods
+    that do not log a key (HER has no ``hcg/...`` diagnostics) are left out of its panels.
+
+    Raises:
+        ValueError: if no run logs one of ``keys`` (the message names the key and lists
+            the keys the runs do log).
+
+    Examples:
+        >>> import tempfile, os
+        >>> rows = [{"env_steps": s, "hcg/entropy_p_he": 3.0 + s / 100} for s in (5, 10, 20)]
+        >>> p = plot_metrics({("Task", "hcg"): [rows]}, ["hcg/entropy_p_he"], os.path.join(tempfile.mkdtemp(), "m.png"))
+        >>> p.exists()
+        True
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    logged = {k for seeds in runs.values() for rows in seeds for r in rows for k in r}
+    missing = [k for k in keys if k not in logged]
+    if missing or not keys:
+        raise ValueError(f"no run logs the metric(s) {missing or list(keys)}; logged keys: {sorted(logged)}")
+    tasks = sorted({t for t, _ in runs})
+    fig, axes = plt.subplots(len(keys), len(tasks), figsize=(5 * len(tasks), 3.4 * len(keys)), squeeze=False)
+    for row, key in zip(axes, keys):
+        for ax, task in zip(row, tasks):
+            curves = [(method, seeds) for (t, method), seeds in runs.items() if t == task]
+            _panel(ax, curves, x=x, y=key, max_x=max_x, title=f"{task}: {key}", ylabel=key, ylim=None)
     return _save(fig, path)
 
 
