@@ -20,7 +20,7 @@ import argparse
 from pathlib import Path
 
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves, plot_metrics
-from torchrl_hcg.utils.tables import budget_table
+from torchrl_hcg.utils.tables import budget_table, window_table
 
 
 def main(argv=None) -> int:
@@ -29,6 +29,8 @@ def main(argv=None) -> int:
     ap.add_argument("out", help="Figure 2 PNG")
     ap.add_argument("--max-steps", type=float, default=None)
     ap.add_argument("--budgets", type=float, nargs="*", default=[25_000, 50_000, 100_000, 200_000])
+    ap.add_argument("--window", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="also print each seed's mean success over evaluations in (LO, HI]")
     ap.add_argument("--tasks", nargs="*", default=None, help="only these tasks")
     ap.add_argument("--methods", nargs="*", default=None, help="Figure 2 methods (default: all but ablation variants)")
     ap.add_argument("--ablation", nargs="*", default=[], help="keys of Figure 3, e.g. hcg.lipschitz hcg.num_clusters")
@@ -47,6 +49,11 @@ def main(argv=None) -> int:
     figures = {"figure2_success": plot_curves(runs, args.out, max_x=args.max_steps)}
     print(f"wrote {args.out}")
     print("\n".join(budget_table(runs, args.budgets, max_steps=args.max_steps)))
+    if args.window:
+        try:
+            print("\n".join(window_table(runs, *args.window)))
+        except ValueError as err:
+            raise SystemExit(str(err))
     if args.ablation:
         out = Path(args.ablation_out or Path(args.out).with_name(Path(args.out).stem + "_ablation.png"))
         try:

@@ -91,7 +91,7 @@ def test_panel_draws_only_methods_with_the_key():
     plt.close(fig)
 
 
-def test_plot_results_script_metrics(tmp_path):
+def test_plot_results_script_metrics_and_window(tmp_path):
     import subprocess
     import sys
     from pathlib import Path
@@ -99,8 +99,9 @@ def test_plot_results_script_metrics(tmp_path):
     _write(tmp_path, "T", "her", 0, [0.0, 0.2])
     script = Path(__file__).resolve().parents[1] / "recipes" / "plot_results.py"
     base = [sys.executable, str(script), str(tmp_path), str(tmp_path / "f2.png"), "--budgets", "2000", "--wandb", "disabled"]
-    ok = subprocess.run(base + ["--metrics", "eval/success_rate"], capture_output=True, text=True)
+    ok = subprocess.run(base + ["--metrics", "eval/success_rate", "--window", "1000", "2000"], capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
+    assert "| T | her | 1/1 | 0.20 | 0.20 ± 0.00 |" in ok.stdout.splitlines()  # mean over (1k, 2k]
     assert (tmp_path / "f2_metrics.png").exists()
     bad = subprocess.run(base + ["--metrics", "hcg/entropy_p_he"], capture_output=True, text=True)
     assert bad.returncode != 0 and "hcg/entropy_p_he" in bad.stderr and "eval/success_rate" in bad.stderr

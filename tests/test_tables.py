@@ -32,3 +32,19 @@ def test_max_steps_and_off_grid_budgets():
     # 700 is not an evaluation step: no cell; a budget beyond max_steps is blank
     _, _, row = budget_table(runs, [700, 1000, 2000], max_steps=1000)
     assert [c.strip() for c in row.strip("|").split("|")][3:] == ["–", "1.00 ± 0.00", "–", "–", "0.750", "–", "0.750 (to 1000)", "1.5 (1k)"]
+
+
+def test_window_means_per_seed_and_over_seeds():
+    import pytest
+
+    from torchrl_hcg.utils.tables import window_table
+
+    runs = {("Push", "her"): [_rows(0.0, 0.2, 0.6, 1.0), _rows(0.2, 0.2, 0.2, 0.4), _rows(0.0, 0.0, 0.5)],
+            ("Push", "hcg"): [_rows(0.1)]}
+    head, rule, hcg, her = window_table(runs, 2000, 4000)
+    assert head == "| task | method | seeds | mean over (2k, 4k] per seed | mean ± std over seeds |"
+    # seed 0: (0.6 + 1.0) / 2 = 0.8; seed 1: (0.2 + 0.4) / 2 = 0.3; seed 2 stopped at 3k -> left out
+    assert her == "| Push | her | 2/3 | 0.80, 0.30, – | 0.55 ± 0.25 |"
+    assert hcg == "| Push | hcg | 0/1 | – | – |"
+    with pytest.raises(ValueError, match="hi > lo"):
+        window_table(runs, 3000, 3000)

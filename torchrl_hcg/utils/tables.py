@@ -7,7 +7,7 @@ import numpy as np
 
 from torchrl_hcg.utils.plotting import curve_stats
 
-__all__ = ["budget_table"]
+__all__ = ["budget_table", "window_table"]
 
 
 def _reached(rows: Sequence[dict], budget: float, x: str, y: str) -> bool:
@@ -70,4 +70,44 @@ def budget_table(
         walls = [(rows[-1]["wall_time"] / 60, rows[-1].get(x, 0)) for rows in seeds if rows and "wall_time" in rows[-1]]
         wall = ", ".join(f"{m:.1f} ({s / 1000:g}k)" for m, s in walls) or "–"
         lines.append(f"| {task} | {method} | {n} | " + " | ".join(success + auc + [last, wall]) + " |")
+    return lines
+
+
+def window_table(
+    runs: Mapping[tuple[str, str], Sequence[Sequence[dict]]],
+    lo: float,
+    hi: float,
+    *,
+    x: str = "env_steps",
+    y: str = "eval/success_rate",
+) -> list[str]:
+    """Markdown table rows: per ``(task, method)``, each seed's mean of ``y`` over the
+    evaluations with ``lo < x <= hi`` (a late window smooths 10-episode evaluations), and
+    the mean ± std of those over seeds. A seed is counted only if it reached ``hi``; the
+    others are listed as ``–`` and the count says how many were used (``(1/2)``).
+
+    Raises:
+        ValueError: if ``hi <= lo``.
+
+    Examples:
+        >>> rows = lambda *v: [{"env_steps": 1000 * (i + 1), "eval/success_rate": s} for i, s in enumerate(v)]
+        >>> runs = {("T", "her"): [rows(0.0, 0.4, 0.8), rows(0.2, 0.6, 0.2), rows(0.0)]}
+        >>> for line in window_table(runs, 1000, 3000): print(line)
+        | task | method | seeds | mean over (1k, 3k] per seed | mean ± std over seeds |
+        |---|---|---|---|---|
+        | T | her | 2/3 | 0.60, 0.40, – | 0.50 ± 0.10 |
+    """
+    if hi <= lo:
+        raise ValueError(f"the window (lo, hi] must have hi > lo, got lo={lo}, hi={hi}.")
+    lines = [f"| task | method | seeds | mean over ({lo / 1000:g}k, {hi / 1000:g}k] per seed | mean ± std over seeds |",
+             "|---|---|---|---|---|"]
+    for (task, method), seeds in sorted(runs.items()):
+        means = []
+        for rows in seeds:
+            vals = [r[y] for r in rows if r.get(y) is not None and lo < r[x] <= hi]
+            means.append(float(np.mean(vals)) if vals and _reached(rows, hi, x, y) else None)
+        used = [m for m in means if m is not None]
+        per_seed = ", ".join("–" if m is None else f"{m:.2f}" for m in means)
+        summary = f"{np.mean(used):.2f} ± {np.std(used):.2f}" if used else "–"
+        lines.append(f"| {task} | {method} | {len(used)}/{len(seeds)} | {per_seed} | {summary} |")
     return lines
