@@ -36,9 +36,10 @@ from torchrl_hcg.trainers import build_trainer  # noqa: E402
 
 def _cpu() -> str:
     try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
     return platform.processor()
@@ -126,7 +127,7 @@ def main() -> None:
     # (2) query latency and recall@n against exact Eq. 3 search
     idx = hook.index
     lat, recalls = [], []
-    for r in range(repeats):
+    for _ in range(repeats):
         batch = hcg.replay_buffer.sample(256)
         nxt = batch["next"]
         t0 = time.perf_counter()

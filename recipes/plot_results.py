@@ -53,14 +53,14 @@ def main(argv=None) -> int:
         try:
             print("\n".join(window_table(runs, *args.window)))
         except ValueError as err:
-            raise SystemExit(str(err))
+            raise SystemExit(str(err)) from None
     if args.ablation:
         out = Path(args.ablation_out or Path(args.out).with_name(Path(args.out).stem + "_ablation.png"))
         try:
             figures["figure3_ablation"] = plot_ablation(args.root, args.ablation, out, max_x=args.max_steps,
                                                         runs=all_runs)
         except ValueError as err:
-            raise SystemExit(str(err))
+            raise SystemExit(str(err)) from None
         print(f"wrote {out}")
         for key in args.ablation:
             variants = {k: v for k, v in all_runs.items() if k[1].startswith(f"hcg,{key}=")}
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
         try:
             figures["metrics"] = plot_metrics(runs, args.metrics, out, max_x=args.max_steps)
         except ValueError as err:
-            raise SystemExit(str(err))
+            raise SystemExit(str(err)) from None
         print(f"wrote {out}")
     if args.wandb != "disabled":
         d = log_figures(Path(args.root) / "figures", figures, wandb_mode=args.wandb)

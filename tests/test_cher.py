@@ -3,10 +3,10 @@ import math
 
 import pytest
 import torch
+from helpers import coded_episodes, l2_reward
 
 from torchrl_hcg.data import HERRelabel, make_episode_buffer
 from torchrl_hcg.data.cher import CHERSampler, facility_location, greedy_select, knn_similarity
-from helpers import coded_episodes, l2_reward
 
 T = 10
 

@@ -2,10 +2,10 @@ import math
 
 import pytest
 import torch
+from helpers import coded_episodes
 
 from torchrl_hcg.data import make_episode_buffer
 from torchrl_hcg.data.ebp import EBPSampler, trajectory_energy
-from helpers import coded_episodes
 
 T = 10
 G = 9.81

@@ -1,6 +1,7 @@
 import math
 
 import torch
+from helpers import coded_episodes, l2_reward
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose
 
@@ -13,7 +14,6 @@ from torchrl_hcg.data import (
     ReplayNeighbourIndex,
 )
 from torchrl_hcg.modules import GoalNormalizer
-from helpers import coded_episodes, l2_reward
 
 T = 20
 
@@ -122,8 +122,10 @@ def test_alpha_zero_keeps_p_ve():
 def test_seeded_and_checkpointed_sampler_is_deterministic(tmp_path):
     rb1, s1, i1 = _stock_buffer(seed=5)
     rb2, s2, i2 = _stock_buffer(seed=5)
-    rb1.sample(); rb2.sample()
-    _fit(s1, i1); _fit(s2, i2)
+    rb1.sample()
+    rb2.sample()
+    _fit(s1, i1)
+    _fit(s2, i2)
     b1, b2 = rb1.sample(), rb2.sample()
     assert torch.equal(b1["index"], b2["index"]) and torch.equal(b1["her_goal"], b2["her_goal"])
     # checkpoint round trip: a fresh sampler loads the curriculum and continues identically

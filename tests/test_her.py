@@ -1,9 +1,9 @@
 import pytest
 import torch
+from helpers import coded_episodes, l2_reward
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_hcg.data import HERRelabel, HERSampler, make_episode_buffer
-from helpers import coded_episodes, l2_reward
 
 T = 10
 

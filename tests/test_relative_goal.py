@@ -1,11 +1,11 @@
 import pytest
 import torch
+from helpers import coded_episodes, l2_reward
 from tensordict import TensorDict
 from torchrl.envs import Compose
 
 from torchrl_hcg.data import HERRelabel, HERSampler, RelativeGoal, make_episode_buffer
 from torchrl_hcg.envs import make_goal_env
-from helpers import coded_episodes, l2_reward
 
 
 def test_root_and_next():

@@ -1,8 +1,8 @@
 import torch
+from helpers import coded_episodes
 
 from torchrl_hcg.data import NeighbourIndex, ReplayNeighbourIndex, make_episode_buffer
 from torchrl_hcg.modules import GoalNormalizer
-from helpers import coded_episodes
 
 T = 10
 

@@ -1,9 +1,9 @@
 """tests for torchrl_hcg.trainers.ddpg (the loop) and its checkpoints"""
 import pytest
 import torch
+from helpers import coded_episodes
 
 from torchrl_hcg.trainers import build_trainer, split_episodes
-from helpers import coded_episodes
 
 # an easy point-mass variant: goal radius 0.1, steps of up to 0.2, 20 steps an episode
 EASY = {"tolerance": 0.1, "action_scale": 0.2, "max_episode_steps": 20}

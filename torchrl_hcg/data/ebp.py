@@ -9,8 +9,9 @@ time step is uniform and the goal is relabelled exactly as HER ``future`` does.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from tensordict import NestedKey

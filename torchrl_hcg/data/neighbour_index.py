@@ -226,12 +226,13 @@ class NeighbourIndex:
                 f"states and rel_goals must have the same number of rows, got "
                 f"{states.shape[0]} and {rel_goals.shape[0]}."
             )
-        if not building and self.states is not None:
-            if states.shape[-1] != self.state_dim or rel_goals.shape[-1] != self.goal_dim:
-                raise ValueError(
-                    f"the index was built with Ds={self.state_dim}, Dg={self.goal_dim}; "
-                    f"got states {tuple(states.shape)} and rel_goals {tuple(rel_goals.shape)}."
-                )
+        if not building and self.states is not None and (
+            states.shape[-1] != self.state_dim or rel_goals.shape[-1] != self.goal_dim
+        ):
+            raise ValueError(
+                f"the index was built with Ds={self.state_dim}, Dg={self.goal_dim}; "
+                f"got states {tuple(states.shape)} and rel_goals {tuple(rel_goals.shape)}."
+            )
 
     def _subsample(self, m: int, generator: torch.Generator) -> Tensor | None:
         if m <= self.max_train_points:
@@ -266,7 +267,7 @@ class NeighbourIndex:
                 raise ValueError(
                     f"payload must have batch_size [M]=[{m}], got {tuple(payload.batch_size)}."
                 )
-            clash = [k for k in _RESERVED_KEYS if k in payload.keys()]
+            clash = [k for k in _RESERVED_KEYS if k in payload.keys()]  # noqa: SIM118 (TensorDict: membership by keys())
             if clash:
                 raise ValueError(f"payload keys {clash} clash with the keys reserved by query() {_RESERVED_KEYS}.")
         self.states = states.detach().to("cpu", torch.float32).contiguous()

@@ -1,7 +1,7 @@
 """The replay-buffer transform that applies hindsight goals drawn by a HER-style sampler."""
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key

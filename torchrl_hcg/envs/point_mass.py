@@ -8,7 +8,7 @@ reward -1/0, truncation only) so that algorithms can be tested end to end in sec
 from __future__ import annotations
 
 import logging
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -154,7 +154,7 @@ class PointMassGoalEnv(EnvBase):
             missing = [
                 k
                 for k in ("observation", "achieved_goal", "desired_goal", "step_count")
-                if k not in tensordict.keys()
+                if k not in tensordict.keys()  # noqa: SIM118 (TensorDict: membership by keys())
             ]
             if missing:
                 raise KeyError(

@@ -1,7 +1,7 @@
 """Goal-conditioned actor and critic networks that normalise their inputs inside the model."""
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase

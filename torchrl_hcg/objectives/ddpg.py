@@ -1,9 +1,9 @@
 """DDPG loss of baselines HER on top of TorchRL's :class:`~torchrl.objectives.DDPGLoss`."""
 from __future__ import annotations
 
-import torch
 from copy import deepcopy
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.objectives import DDPGLoss, ValueEstimators

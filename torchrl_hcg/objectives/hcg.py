@@ -168,7 +168,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
             "hcg/neighbour_fraction": has_nb.float().mean(),
             "hcg/mean_neighbours": mask.sum(-1).float().mean(),
             "hcg/mean_F": finite_F.mean() if finite_F.numel() else torch.tensor(float("nan")),
-            "hcg/unfamiliar_fraction": (has_nb & (F <= self.eps2)).float().mean(),
+            "hcg/unfamiliar_fraction": (has_nb & (self.eps2 >= F)).float().mean(),
             "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else torch.tensor(float("nan")),
         }
         return value, info
@@ -184,4 +184,4 @@ class HCGDDPGLoss(GoalDDPGLoss):
         if mask.any():
             q_nb[mask], _ = self.neighbour_values(nb["index"][mask])
         F = likelihood(q_self, q_nb, mask)
-        return mask.any(-1) & (F > self.eps2)
+        return mask.any(-1) & (self.eps2 < F)

@@ -3,15 +3,14 @@ from __future__ import annotations
 
 import logging
 import random
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
 from tensordict.nn import TensorDictSequential
-from torchrl.envs import EnvBase
-
-from torchrl.envs import Compose
+from torchrl.envs import Compose, EnvBase
 
 from torchrl_hcg.data import (
     ClusterSkewedGMM,
@@ -23,7 +22,8 @@ from torchrl_hcg.data import (
     ReplayNeighbourIndex,
     make_episode_buffer,
 )
-from torchrl_hcg.envs import GOAL_TASKS, horizon as env_horizon, make_goal_env, make_reward_fn, task_family
+from torchrl_hcg.envs import GOAL_TASKS, make_goal_env, make_reward_fn, task_family
+from torchrl_hcg.envs import horizon as env_horizon
 from torchrl_hcg.modules import GOAL_INPUTS, GaussianEpsilonExploration, make_goal_actor_critic
 from torchrl_hcg.objectives.bounds import BOUND_MODES
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss

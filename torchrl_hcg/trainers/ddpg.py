@@ -5,9 +5,10 @@ import logging
 import random
 import shutil
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -142,8 +143,8 @@ class GoalDDPGTrainer:
         critic_lr: float = 1e-3,
         run_logger: Any = None,
         run_dir: str | Path | None = None,
-        on_cycle: Callable[["GoalDDPGTrainer"], None] | None = None,
-        on_epoch: Callable[["GoalDDPGTrainer", dict], None] | None = None,
+        on_cycle: Callable[[GoalDDPGTrainer], None] | None = None,
+        on_epoch: Callable[[GoalDDPGTrainer, dict], None] | None = None,
         hooks: list | None = None,
     ) -> None:
         self.config = config or LoopConfig()

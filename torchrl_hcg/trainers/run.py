@@ -7,8 +7,8 @@ script can start a run from a config.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import faiss
 import torch

@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 
 def plot_success(rows: Sequence[dict], path: str | os.PathLike, *, x: str = "env_steps", y: str = "eval/success_rate", title: str = "") -> Path:
