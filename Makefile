@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo install bench clean
+.PHONY: test lint demo install bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,10 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --doctest-modules torchrl_hcg tests
+
+# ruff with the rules in pyproject.toml (CI runs it after the tests)
+lint: $(STAMP)
+	$(VENV)/bin/ruff check torchrl_hcg recipes tests benchmarks
 
 # A few minutes of DDPG+HER on FetchReach-v4 (reaches ~1.0 success within its first epoch).
 demo: $(STAMP)

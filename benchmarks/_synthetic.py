@@ -5,7 +5,9 @@ import torch
 from tensordict import TensorDict
 
 
-def random_walk_episodes(n: int, horizon: int, obs_dim: int, goal_dim: int, action_dim: int, *, seed: int = 0) -> TensorDict:
+def random_walk_episodes(
+    n: int, horizon: int, obs_dim: int, goal_dim: int, action_dim: int, *, seed: int = 0
+) -> TensorDict:
     """``n`` episodes ``[n, T]`` whose observations and achieved goals drift smoothly."""
     g = torch.Generator().manual_seed(seed)
     start = torch.randn(n, 1, obs_dim, generator=g)

@@ -165,7 +165,11 @@ def main() -> None:
         values[str(dtype)] = (q_pi, lipschitz_bound(q_nb, nb["distance"], nb["mask"], loss.lipschitz))
     loss.neighbour_dtype = torch.float32
     has = nb["mask"].any(-1)
-    bound_err = (values["torch.float32"][1][has] - values["torch.bfloat16"][1][has]).abs().max().item() if has.any() else float("nan")
+    bound_err = (
+        (values["torch.float32"][1][has] - values["torch.bfloat16"][1][has]).abs().max().item()
+        if has.any()
+        else float("nan")
+    )
     q_err = (values["torch.float32"][0] - values["torch.bfloat16"][0]).abs().max().item()
 
     rows = [
@@ -175,7 +179,8 @@ def main() -> None:
          f"index {idx.num_points} points, {idx.index.index_type}, {nb_per_query:.1f} exact neighbours/query"),
         ("(2) recall@n vs exact Eq. 3", statistics.median(recalls), ">= 0.9", statistics.median(recalls) >= 0.9,
          f"n = {idx.index.num_neighbours}, eps1 = {idx.index.radius}"),
-        ("(3) index rebuild [s]", statistics.median(builds), "info", True, f"K = {idx.index.num_clusters} k-means + IVF"),
+        ("(3) index rebuild [s]", statistics.median(builds), "info", True,
+         f"K = {idx.index.num_clusters} k-means + IVF"),
         ("(4) bf16/fp32 time, neighbour forwards", timings["torch.bfloat16"] / timings["torch.float32"], "info", True,
          f"{len(ids)} points; max |bound diff| {bound_err:.4f}, max |Q diff| {q_err:.4f}"),
     ]
@@ -184,7 +189,9 @@ def main() -> None:
         flag = "" if goal == "info" else ("PASS" if ok else "FAIL")
         print(f"{name:40s} {value:9.3f}  goal {goal:7s} {flag:4s}  {note}")
     if args.json:
-        Path(args.json).write_text(json.dumps({r[0]: {"value": r[1], "goal": r[2], "note": r[4]} for r in rows}, indent=2))
+        Path(args.json).write_text(
+            json.dumps({r[0]: {"value": r[1], "goal": r[2], "note": r[4]} for r in rows}, indent=2)
+        )
 
 
 if __name__ == "__main__":

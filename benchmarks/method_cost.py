@@ -85,7 +85,8 @@ def main() -> None:
     print("| method | ms per gradient step | / HER | ms per rb.sample(256) | / HER |")
     print("|---|---|---|---|---|")
     for k in kinds:
-        print(f"| {k} | {1e3 * med[k]:.1f} | {med[k] / med['her']:.2f} | {1e3 * med_s[k]:.2f} | {med_s[k] / med_s['her']:.2f} |")
+        print(f"| {k} | {1e3 * med[k]:.1f} | {med[k] / med['her']:.2f} | "
+              f"{1e3 * med_s[k]:.2f} | {med_s[k] / med_s['her']:.2f} |")
     if args.json:
         Path(args.json).write_text(json.dumps({"size": size, "step_s": step, "sample_s": sample}, indent=1))
 

@@ -97,7 +97,9 @@ def machine_info(threads: int) -> dict[str, Any]:
 
 def versions() -> dict[str, str]:
     out = {}
-    for name in ("torch", "torchrl", "tensordict", "gymnasium", "gymnasium_robotics", "mujoco", "numpy", "stable_baselines3"):
+    for name in (
+        "torch", "torchrl", "tensordict", "gymnasium", "gymnasium_robotics", "mujoco", "numpy", "stable_baselines3"
+    ):
         try:
             mod = __import__(name)
             out[name] = getattr(mod, "__version__", "?")
@@ -382,7 +384,9 @@ def median(xs: list[float]) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--env", default="FetchReach-v4", help="goal env id (default FetchReach-v4)")
     p.add_argument("--quick", action="store_true", help="short smoke mode (< 60 s)")
     p.add_argument("--json", metavar="PATH", help="also write the numbers to PATH")
@@ -457,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
         goal = GOALS[name]
         verdict = "PASS" if ratio >= goal else "FAIL"
         label, ref_label = labels[name]
-        print(f"{label:<28} {ours_m:>9.1f} {ref_m:>10.1f} {ratio:>7.2f} {'>= ' + str(goal):>7}  {verdict:<7}  ({ref_label})")
+        print(f"{label:<28} {ours_m:>9.1f} {ref_m:>10.1f} {ratio:>7.2f} {'>= ' + str(goal):>7}  "
+              f"{verdict:<7}  ({ref_label})")
         summary[name] = {
             "ours": ours_m, "reference": ref_m, "ratio": ratio, "goal": goal, "pass": ratio >= goal,
             "ours_runs": v["ours"], "reference_runs": v["ref"],

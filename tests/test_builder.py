@@ -30,7 +30,8 @@ def _cfg(**over):
         ({"model__goal_input": "relatve"}, r"model\.goal_input='relatve' is unknown"),
         ({"hcg__bound_mode": "min"}, r"hcg\.bound_mode='min' is unknown; expected one of \['replace', 'max'\]"),
         ({"hcg__neighbour_dtype": "fp16"}, r"hcg\.neighbour_dtype='fp16' is unknown"),
-        ({"env__num_workers": 2, "trainer__episodes_per_cycle": 3}, r"episodes_per_cycle=3 must be a multiple of env\.num_workers=2"),
+        ({"env__num_workers": 2, "trainer__episodes_per_cycle": 3},
+         r"episodes_per_cycle=3 must be a multiple of env\.num_workers=2"),
         ({"env__name": "Pendulum-v1"}, r"env\.name='Pendulum-v1'.*expected observation keys"),
         ({"env__name": "NoSuchTask-v9"}, r"env\.name='NoSuchTask-v9'.*FetchPush-v4"),
     ],
@@ -58,7 +59,8 @@ def test_every_method_runs_on_every_task_through_the_same_code(kind, task):
 
     cfg = {"env": {"name": task}, "replay": {"kind": kind, "size": 5000},
            "model": {"hidden": [16, 16]}, "hcg": {"rebuild_every": 2, "num_clusters": 4},
-           "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 2, "batch_size": 16, "test_episodes": 1}}
+           "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 2, "batch_size": 16,
+                       "test_episodes": 1}}
     trainer = build_trainer(cfg)
     assert type(trainer.replay_buffer.sampler).__name__ == KINDS[kind]
     history = trainer.train()

@@ -12,7 +12,9 @@ T = 10
 
 
 def brute_force(sim, bias, k):
-    return max(float(facility_location(sim, bias, torch.tensor(s))) for s in itertools.combinations(range(sim.shape[0]), k))
+    return max(
+        float(facility_location(sim, bias, torch.tensor(s))) for s in itertools.combinations(range(sim.shape[0]), k)
+    )
 
 
 def episodes(ids):

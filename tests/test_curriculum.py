@@ -123,7 +123,9 @@ class TestFit:
         samples = gmm.sample(50_000, generator=torch.Generator().manual_seed(3))
         emp = torch.cov(samples.T).trace().item()
         assert gmm.diagnostics()["mixture_cov_trace"] == pytest.approx(emp, rel=0.03)
-        assert gmm.diagnostics()["gmm_spread"] == pytest.approx(true_covs.diagonal(dim1=-2, dim2=-1).sum(-1).mean().item(), rel=0.05)
+        assert gmm.diagnostics()["gmm_spread"] == pytest.approx(
+            true_covs.diagonal(dim1=-2, dim2=-1).sum(-1).mean().item(), rel=0.05
+        )
 
     def test_log_prob_one_component_by_hand(self):
         g = torch.Generator().manual_seed(4)

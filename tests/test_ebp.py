@@ -51,7 +51,9 @@ def test_trajectory_energy_fetch_by_hand():
     assert trajectory_energy(fast, family="fetch").item() == pytest.approx(0.5, abs=1e-6)
     assert trajectory_energy(fast, family="fetch", clip_energy=None).item() == pytest.approx(2.2848, abs=1e-5)
     # weights: potential only -> U diffs 0.7848, 0 -> unclipped 0.7848
-    assert trajectory_energy(fast, family="fetch", clip_energy=None, w_linear=0.0).item() == pytest.approx(0.7848, abs=1e-5)
+    assert trajectory_energy(fast, family="fetch", clip_energy=None, w_linear=0.0).item() == pytest.approx(
+        0.7848, abs=1e-5
+    )
     # a falling object gives no energy (negative diffs clipped to 0); fewer than 3 points: 0
     assert trajectory_energy(fast.flip(1), family="fetch", w_linear=0.0).item() == 0.0
     assert trajectory_energy(ag[:, :2], family="fetch").item() == 0.0

@@ -46,8 +46,8 @@ def _loss(eps2, lipschitz, use_bound=True, bound_mode="replace"):
                           "action": torch.tensor([[1.0], [-1.0], [0.0]]), "goal_feature": dg - ag}, [3])
     index.index.build(obs, dg - ag, payload)
     index.version += 1
-    loss = HCGDDPGLoss(actor, critic, index, gamma=GAMMA, lipschitz=lipschitz, eps2=eps2, use_bound=use_bound, action_l2=0.0,
-                       bound_mode=bound_mode)
+    loss = HCGDDPGLoss(actor, critic, index, gamma=GAMMA, lipschitz=lipschitz, eps2=eps2, use_bound=use_bound,
+                       action_l2=0.0, bound_mode=bound_mode)
     return loss
 
 
@@ -57,7 +57,8 @@ def _batch(next_s):
     z = torch.zeros(n, 1)
     return TensorDict({"observation": s, "desired_goal": z, "achieved_goal": z, "action": z,
                        "next": {"observation": s, "desired_goal": z, "achieved_goal": z, "reward": -torch.ones(n, 1),
-                                "done": torch.zeros(n, 1, dtype=torch.bool), "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+                                "done": torch.zeros(n, 1, dtype=torch.bool),
+                                "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
 
 
 def test_unfamiliar_state_uses_lipschitz_bound():

@@ -175,7 +175,9 @@ def test_relabel_works_on_sampled_batch_and_checks_rows():
         relabel(coded_episodes(range(1), T)[0])
     bad = coded_episodes(range(2), T)
     bad["next", "done"][1, 3] = True
-    guarded = make_episode_buffer(capacity=10 * T, horizon=T, sampler=sampler, transform=HERRelabel(l2_reward(), sampler=sampler))
+    guarded = make_episode_buffer(
+        capacity=10 * T, horizon=T, sampler=sampler, transform=HERRelabel(l2_reward(), sampler=sampler)
+    )
     with pytest.raises(ValueError, match=r"Rows \[1\] are not single episodes"):
         guarded.extend(bad)
 

@@ -98,8 +98,10 @@ def test_plot_results_script_metrics_and_window(tmp_path):
 
     _write(tmp_path, "T", "her", 0, [0.0, 0.2])
     script = Path(__file__).resolve().parents[1] / "recipes" / "plot_results.py"
-    base = [sys.executable, str(script), str(tmp_path), str(tmp_path / "f2.png"), "--budgets", "2000", "--wandb", "disabled"]
-    ok = subprocess.run(base + ["--metrics", "eval/success_rate", "--window", "1000", "2000"], capture_output=True, text=True)
+    base = [sys.executable, str(script), str(tmp_path), str(tmp_path / "f2.png"), "--budgets", "2000",
+            "--wandb", "disabled"]
+    ok = subprocess.run(base + ["--metrics", "eval/success_rate", "--window", "1000", "2000"],
+                        capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     assert "| T | her | 1/1 | 0.20 | 0.20 ± 0.00 |" in ok.stdout.splitlines()  # mean over (1k, 2k]
     assert (tmp_path / "f2_metrics.png").exists()

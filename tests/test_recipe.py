@@ -51,7 +51,8 @@ def test_recipe_smoke_and_resume(tmp_path):
 
 @pytest.mark.parametrize(
     "arg, pattern",
-    [("replay.kind=nope", "replay.kind='nope' is unknown"), ("trainer.batch_size=0", "trainer.batch_size must be a positive")],
+    [("replay.kind=nope", "replay.kind='nope' is unknown"),
+     ("trainer.batch_size=0", "trainer.batch_size must be a positive")],
 )
 def test_recipe_rejects_bad_config(tmp_path, arg, pattern):
     out = _run([*TINY, arg, f"logger.run_dir={tmp_path / 'x'}"], cwd=tmp_path)

@@ -10,7 +10,8 @@ from torchrl_hcg.envs import make_goal_env
 
 def test_root_and_next():
     td = TensorDict({"desired_goal": torch.tensor([[1.0, 2.0]]), "achieved_goal": torch.tensor([[0.5, 0.5]]),
-                     "next": {"desired_goal": torch.tensor([[1.0, 2.0]]), "achieved_goal": torch.tensor([[1.0, 0.0]])}}, [1])
+                     "next": {"desired_goal": torch.tensor([[1.0, 2.0]]),
+                              "achieved_goal": torch.tensor([[1.0, 0.0]])}}, [1])
     out = RelativeGoal()(td)
     assert out["relative_goal"].tolist() == [[0.5, 1.5]]
     assert out["next", "relative_goal"].tolist() == [[0.0, 2.0]]

@@ -9,7 +9,8 @@ T = 10
 
 def _index(**kw):
     return ReplayNeighbourIndex(
-        GoalNormalizer(2, 2), NeighbourIndex(num_clusters=4, radius=100.0), generator=torch.Generator().manual_seed(0), **kw
+        GoalNormalizer(2, 2), NeighbourIndex(num_clusters=4, radius=100.0),
+        generator=torch.Generator().manual_seed(0), **kw
     )
 
 

@@ -23,7 +23,9 @@ def test_budget_cells_use_the_seeds_that_reached_them():
     # AUC to 2k: medians (0.0, 0.2) -> 0.1; to 4k over the two seeds: medians 0.1, 0.2, 0.4, 0.7 -> 0.35
     assert cells[5] == "0.100" and cells[6] == "0.350 (2/3)"
     assert cells[7] == "0.100 (to 2000)"
-    assert [c.strip() for c in hcg.strip("|").split("|")][3:] == ["0.30 ± 0.00", "–", "0.200", "–", "0.200 (to 2000)", "–"]
+    assert [c.strip() for c in hcg.strip("|").split("|")][3:] == [
+        "0.30 ± 0.00", "–", "0.200", "–", "0.200 (to 2000)", "–"
+    ]
 
 
 def test_max_steps_and_off_grid_budgets():
@@ -31,7 +33,9 @@ def test_max_steps_and_off_grid_budgets():
     runs[("T", "her")][0][-1]["wall_time"] = 90.0
     # 700 is not an evaluation step: no cell; a budget beyond max_steps is blank
     _, _, row = budget_table(runs, [700, 1000, 2000], max_steps=1000)
-    assert [c.strip() for c in row.strip("|").split("|")][3:] == ["–", "1.00 ± 0.00", "–", "–", "0.750", "–", "0.750 (to 1000)", "1.5 (1k)"]
+    assert [c.strip() for c in row.strip("|").split("|")][3:] == [
+        "–", "1.00 ± 0.00", "–", "–", "0.750", "–", "0.750 (to 1000)", "1.5 (1k)"
+    ]
 
 
 def test_window_means_per_seed_and_over_seeds():

@@ -399,7 +399,11 @@ class ClusterSkewedGMM:
             return
         k = state_dict["cluster_weights"].shape[0]
         loc = state_dict["loc"]
-        if loc.dim() != 2 or loc.shape[0] != k or state_dict["covariance_matrix"].shape != (k, loc.shape[1], loc.shape[1]):
+        if (
+            loc.dim() != 2
+            or loc.shape[0] != k
+            or state_dict["covariance_matrix"].shape != (k, loc.shape[1], loc.shape[1])
+        ):
             raise ValueError(
                 f"inconsistent shapes in state_dict: cluster_weights {tuple(state_dict['cluster_weights'].shape)}, "
                 f"loc {tuple(loc.shape)}, covariance_matrix {tuple(state_dict['covariance_matrix'].shape)}."

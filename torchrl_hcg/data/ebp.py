@@ -112,7 +112,9 @@ def trajectory_energy(
     """
     _check_family(family)
     if not isinstance(achieved_goals, torch.Tensor) or achieved_goals.ndim != 3:
-        shape = tuple(achieved_goals.shape) if isinstance(achieved_goals, torch.Tensor) else type(achieved_goals).__name__
+        shape = (
+            tuple(achieved_goals.shape) if isinstance(achieved_goals, torch.Tensor) else type(achieved_goals).__name__
+        )
         raise ValueError(f"achieved_goals must be a tensor of shape [n, L, G], got {shape}.")
     need = 7 if family == "hand" else 3
     if achieved_goals.shape[-1] < need:
@@ -294,7 +296,9 @@ class EBPSampler(HERSampler):
         if self.energy_fn is not None:
             energy = torch.as_tensor(self.energy_fn(trajectories))
         else:
-            energy = trajectory_energy(trajectories, family=self.family, clip_energy=self.clip_energy, **self.energy_kwargs)
+            energy = trajectory_energy(
+                trajectories, family=self.family, clip_energy=self.clip_energy, **self.energy_kwargs
+            )
         if energy.shape != trajectories.shape[:1]:
             raise ValueError(
                 f"energy_fn must return one energy per trajectory, shape [{trajectories.shape[0]}], "
@@ -386,11 +390,17 @@ class EBPSampler(HERSampler):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         super().load_state_dict(state_dict)
         if state_dict.get("family", self.family) != self.family:
-            raise ValueError(f"Sampler state is for family {state_dict['family']!r}, this sampler uses {self.family!r}.")
+            raise ValueError(
+                f"Sampler state is for family {state_dict['family']!r}, this sampler uses {self.family!r}."
+            )
         energy = torch.as_tensor(state_dict["energy"], dtype=torch.float64)
-        stale = torch.as_tensor(state_dict.get("stale", torch.zeros(energy.numel(), dtype=torch.bool)), dtype=torch.bool)
+        stale = torch.as_tensor(
+            state_dict.get("stale", torch.zeros(energy.numel(), dtype=torch.bool)), dtype=torch.bool
+        )
         if stale.shape != energy.shape:
-            raise ValueError(f"Sampler state: 'stale' {tuple(stale.shape)} does not match 'energy' {tuple(energy.shape)}.")
+            raise ValueError(
+                f"Sampler state: 'stale' {tuple(stale.shape)} does not match 'energy' {tuple(energy.shape)}."
+            )
         self._energy = energy.clone()
         self._stale = stale.clone()
         self.temperature = float(state_dict.get("temperature", self.temperature))

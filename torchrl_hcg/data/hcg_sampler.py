@@ -129,7 +129,10 @@ class HCGSampler(HERSampler):
             cov = c.covariance_matrix.double()
             chol = torch.linalg.cholesky(cov)
             self._inv_chol = torch.linalg.inv(chol).float()  # [K, G, G], L^-1
-            self._log_norm = (-torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1) - 0.5 * cov.shape[-1] * math.log(2 * math.pi)).float()
+            self._log_norm = (
+                -torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+                - 0.5 * cov.shape[-1] * math.log(2 * math.pi)
+            ).float()
             self._loc = c.loc.float()
             self._chol_version = c.num_updates
         diff = x.unsqueeze(-2) - self._loc  # [N, K, G]
@@ -177,7 +180,11 @@ class HCGSampler(HERSampler):
         k = self.index.index.num_clusters
         if k == 0 or valid_clusters.numel() == 0:
             return {}
-        counts = self._he_counts if self._he_counts is not None and self._he_counts.numel() == k else torch.zeros(k, dtype=torch.long)
+        counts = (
+            self._he_counts
+            if self._he_counts is not None and self._he_counts.numel() == k
+            else torch.zeros(k, dtype=torch.long)
+        )
         sampled = torch.repeat_interleave(torch.arange(k), counts)
         self.curriculum.update(valid_goal_features.to(torch.float32), valid_clusters, sampled, k)
         self._he_counts = torch.zeros(k, dtype=torch.long)

@@ -98,7 +98,9 @@ class ReplayNeighbourIndex:
         return desired_goal - achieved_goal if self.goal_space == "relative" else desired_goal
 
     @torch.no_grad()
-    def features(self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def features(
+        self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         s = self.normalizer.obs(observation)
         if self.goal_space == "relative":
             g = self.normalizer.rel_goal(desired_goal - achieved_goal)
@@ -135,7 +137,9 @@ class ReplayNeighbourIndex:
         data = TensorDict({k: read_storage(storage, k, idx) for k in PAYLOAD_KEYS}, [m])
         n_her = int(round(m * self.hindsight_fraction))
         if n_her:
-            goals = read_storage(storage, self.achieved_goal_key, draws.draw_goal_times(ep[:n_her], t[:n_her], n_eps, T))
+            goals = read_storage(
+                storage, self.achieved_goal_key, draws.draw_goal_times(ep[:n_her], t[:n_her], n_eps, T)
+            )
             data["desired_goal"][:n_her] = goals
         data.set("goal_feature", self.goal_feature(data["desired_goal"], data["achieved_goal"]))
         s, gf = self.features(data["observation"], data["desired_goal"], data["achieved_goal"])

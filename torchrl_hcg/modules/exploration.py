@@ -56,7 +56,9 @@ class GaussianEpsilonExploration(TensorDictModuleBase):
         action = (action + self.noise_eps * self.max_action * noise).clamp(-self.max_action, self.max_action)
         lead = action.shape[:-1]
         use_random = torch.rand(lead, generator=g, device=action.device) < self.random_eps
-        random_action = (torch.rand(action.shape, generator=g, dtype=action.dtype, device=action.device) * 2 - 1) * self.max_action
+        random_action = (
+            torch.rand(action.shape, generator=g, dtype=action.dtype, device=action.device) * 2 - 1
+        ) * self.max_action
         action = torch.where(use_random.unsqueeze(-1), random_action, action)
         tensordict.set(self.action_key, action)
         return tensordict

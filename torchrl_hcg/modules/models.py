@@ -53,7 +53,9 @@ class GoalNormalizer(nn.Module):
     def update_from(self, td: TensorDictBase) -> None:
         self.update(td.get("observation"), td.get("desired_goal"), td.get("achieved_goal"))
 
-    def features(self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor) -> torch.Tensor:
+    def features(
+        self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor
+    ) -> torch.Tensor:
         parts = [self.obs(observation)]
         if self.goal_input in ("absolute", "both"):
             parts.append(self.goal(desired_goal))
@@ -65,13 +67,26 @@ class GoalNormalizer(nn.Module):
 class GoalActorNet(nn.Module):
     """Deterministic policy π(s, g) = max_action · tanh(MLP(normalised features))."""
 
-    def __init__(self, normalizer: GoalNormalizer, action_dim: int, hidden: Sequence[int] = (256, 256, 256), max_action: float = 1.0) -> None:
+    def __init__(
+        self,
+        normalizer: GoalNormalizer,
+        action_dim: int,
+        hidden: Sequence[int] = (256, 256, 256),
+        max_action: float = 1.0,
+    ) -> None:
         super().__init__()
         self.normalizer = normalizer
         self.max_action = max_action
-        self.mlp = MLP(in_features=normalizer.feature_dim, out_features=action_dim, num_cells=list(hidden), activation_class=nn.ReLU)
+        self.mlp = MLP(
+            in_features=normalizer.feature_dim,
+            out_features=action_dim,
+            num_cells=list(hidden),
+            activation_class=nn.ReLU,
+        )
 
-    def forward(self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor
+    ) -> torch.Tensor:
         x = self.normalizer.features(observation, desired_goal, achieved_goal)
         return self.max_action * torch.tanh(self.mlp(x))
 
@@ -79,13 +94,26 @@ class GoalActorNet(nn.Module):
 class GoalCriticNet(nn.Module):
     """Q(s, g, a) = MLP([normalised features, a / max_action])."""
 
-    def __init__(self, normalizer: GoalNormalizer, action_dim: int, hidden: Sequence[int] = (256, 256, 256), max_action: float = 1.0) -> None:
+    def __init__(
+        self,
+        normalizer: GoalNormalizer,
+        action_dim: int,
+        hidden: Sequence[int] = (256, 256, 256),
+        max_action: float = 1.0,
+    ) -> None:
         super().__init__()
         self.normalizer = normalizer
         self.max_action = max_action
-        self.mlp = MLP(in_features=normalizer.feature_dim + action_dim, out_features=1, num_cells=list(hidden), activation_class=nn.ReLU)
+        self.mlp = MLP(
+            in_features=normalizer.feature_dim + action_dim,
+            out_features=1,
+            num_cells=list(hidden),
+            activation_class=nn.ReLU,
+        )
 
-    def forward(self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor, action: torch.Tensor
+    ) -> torch.Tensor:
         x = self.normalizer.features(observation, desired_goal, achieved_goal)
         return self.mlp(torch.cat([x, action / self.max_action], -1))
 

@@ -82,7 +82,9 @@ def validate_config(cfg: Any) -> None:
     for name in ("optim.actor_lr", "optim.critic_lr"):
         _positive(cfg, name, float)
     if (_get(cfg, "trainer.updates_per_cycle", 0) or 0) < 0:
-        raise ValueError(f"Config field trainer.updates_per_cycle must be >= 0, got {_get(cfg, 'trainer.updates_per_cycle')}.")
+        raise ValueError(
+            f"Config field trainer.updates_per_cycle must be >= 0, got {_get(cfg, 'trainer.updates_per_cycle')}."
+        )
     gamma = _get(cfg, "optim.gamma")
     if gamma is not None and not 0 < gamma < 1:
         raise ValueError(f"Config field optim.gamma must be in (0, 1), got {gamma}.")
@@ -107,7 +109,9 @@ def validate_config(cfg: Any) -> None:
         raise ValueError(f"Config field trainer.batch_size={batch} is larger than replay.size={size}.")
     goal_input = _get(cfg, "model.goal_input", "absolute")
     if goal_input not in GOAL_INPUTS:
-        raise ValueError(f"Config field model.goal_input={goal_input!r} is unknown; expected one of {list(GOAL_INPUTS)}.")
+        raise ValueError(
+            f"Config field model.goal_input={goal_input!r} is unknown; expected one of {list(GOAL_INPUTS)}."
+        )
     for field, allowed in (("hcg.bound_mode", BOUND_MODES), ("hcg.neighbour_dtype", ("bfloat16", "float32"))):
         value = _get(cfg, field, allowed[0])
         if value not in allowed:
@@ -226,7 +230,11 @@ def build_trainer(
         transform=parts["transform"],
         batch_size=int(_get(cfg, "trainer.batch_size", 256)),
         storage=_get(cfg, "replay.storage", "tensor"),
-        scratch_dir=str(Path(run_dir) / "replay_memmap") if run_dir is not None and _get(cfg, "replay.storage") == "memmap" else None,
+        scratch_dir=(
+            str(Path(run_dir) / "replay_memmap")
+            if run_dir is not None and _get(cfg, "replay.storage") == "memmap"
+            else None
+        ),
         generator=generator,
     )
     exploration = GaussianEpsilonExploration(

@@ -81,7 +81,9 @@ def split_episodes(batch: TensorDictBase, horizon: int) -> TensorDictBase:
     """
     flat = batch.reshape(-1)
     if flat.numel() % horizon:
-        raise RuntimeError(f"A collector batch of {flat.numel()} steps is not a whole number of episodes of T={horizon}.")
+        raise RuntimeError(
+            f"A collector batch of {flat.numel()} steps is not a whole number of episodes of T={horizon}."
+        )
     eps = flat.reshape(flat.numel() // horizon, horizon)
     ids = eps.get(("collector", "traj_ids"), None)
     if ids is not None and not bool((ids == ids[:, :1]).all()):
@@ -223,7 +225,11 @@ class GoalDDPGTrainer:
         if n:
             self.target_updater.step()
             # one conversion per cycle, not one per metric and step
-            means = {k: torch.stack([o[k] for o in outs]).float().nanmean().item() for k, v in outs[0].items() if v.numel() == 1}
+            means = {
+                k: torch.stack([o[k] for o in outs]).float().nanmean().item()
+                for k, v in outs[0].items()
+                if v.numel() == 1
+            }
             if masks:
                 means["relabel_fraction"] = torch.cat(masks).float().mean().item()
             self._last_losses = means

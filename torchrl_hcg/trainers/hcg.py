@@ -49,7 +49,11 @@ class HCGHook:
         min_valid: int = 256,
         generator: torch.Generator | None = None,
     ) -> None:
-        for name, v in (("rebuild_every", rebuild_every), ("curriculum_every", curriculum_every), ("validity_points", validity_points)):
+        for name, v in (
+            ("rebuild_every", rebuild_every),
+            ("curriculum_every", curriculum_every),
+            ("validity_points", validity_points),
+        ):
             if v <= 0:
                 raise ValueError(f"hcg.{name} must be positive, got {v}.")
         self.index = index

@@ -119,7 +119,9 @@ def plan_grid(
         cells = [(t, v, s) for t in tasks for s in seeds for v in variants]
     else:
         cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
-    return [GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra) for t, (label, kind, extra), s in cells]
+    return [
+        GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra) for t, (label, kind, extra), s in cells
+    ]
 
 
 def grid_status(runs: Sequence[GridRun]) -> list[str]:
@@ -160,8 +162,8 @@ def run_command(run: GridRun, recipe: str | os.PathLike, overrides: Sequence[str
     if run.resumable:
         cmd.append(f"resume={_quote(run.run_dir)}")
     else:
-        cmd += [f"env.name={run.task}", f"replay.kind={run.kind}", f"seed={run.seed}", f"logger.run_dir={_quote(run.run_dir)}",
-                *run.overrides]
+        cmd += [f"env.name={run.task}", f"replay.kind={run.kind}", f"seed={run.seed}",
+                f"logger.run_dir={_quote(run.run_dir)}", *run.overrides]
     return cmd + [*overrides, "logger.progress=false"]
 
 

@@ -6,7 +6,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 
-def plot_success(rows: Sequence[dict], path: str | os.PathLike, *, x: str = "env_steps", y: str = "eval/success_rate", title: str = "") -> Path:
+def plot_success(
+    rows: Sequence[dict],
+    path: str | os.PathLike,
+    *,
+    x: str = "env_steps",
+    y: str = "eval/success_rate",
+    title: str = "",
+) -> Path:
     """Writes a PNG of ``y`` against ``x`` from logged metric rows and returns its path.
 
     Examples:
@@ -67,7 +74,9 @@ def load_runs(root: str | os.PathLike) -> dict[tuple[str, str], list[list[dict]]
     return runs
 
 
-def curve_stats(seeds: Sequence[Sequence[dict]], *, x: str = "env_steps", y: str = "eval/success_rate", max_x: float | None = None):
+def curve_stats(
+    seeds: Sequence[Sequence[dict]], *, x: str = "env_steps", y: str = "eval/success_rate", max_x: float | None = None
+):
     """Median and standard deviation over seeds at the x values all seeds reached."""
     import numpy as np
 
@@ -76,7 +85,11 @@ def curve_stats(seeds: Sequence[Sequence[dict]], *, x: str = "env_steps", y: str
         xs = {r[x] for r in rows if r.get(y) is not None and (max_x is None or r[x] <= max_x)}
         common = xs if common is None else common & xs
     xs = np.array(sorted(common or []))
-    table = np.array([[next(r[y] for r in rows if r[x] == v) for v in xs] for rows in seeds]) if len(xs) else np.zeros((len(seeds), 0))
+    table = (
+        np.array([[next(r[y] for r in rows if r[x] == v) for v in xs] for rows in seeds])
+        if len(xs)
+        else np.zeros((len(seeds), 0))
+    )
     return xs, np.median(table, 0) if len(xs) else xs, table.std(0) if len(xs) else xs, table
 
 

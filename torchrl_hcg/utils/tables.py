@@ -46,7 +46,7 @@ def budget_table(
         | task | method | seeds | 2k | 3k | AUC to 2k | AUC to 3k | AUC (to last common step) | wall min (steps) per seed |
         |---|---|---|---|---|---|---|---|---|
         | T | her | 2 | 0.50 ± 0.10 | 0.80 ± 0.00 (1/2) | 0.300 | 0.400 (1/2) | 0.300 (to 2000) | – |
-    """
+    """  # noqa: E501 (a doctest output row)
     head = [f"{b / 1000:g}k" for b in budgets]
     lines = ["| task | method | seeds | " + " | ".join(head + [f"AUC to {h}" for h in head])
              + (" | " if head else "") + "AUC (to last common step) | wall min (steps) per seed |",
