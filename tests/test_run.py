@@ -36,3 +36,47 @@ def test_resume_auto_starts_then_continues(tmp_path):
 def test_resume_of_a_folder_that_is_not_a_run(tmp_path):
     with pytest.raises(FileNotFoundError, match="no config.yaml"):
         resolve_run(_cfg(f"resume={tmp_path}"))
+
+
+def test_load_run_restores_an_hcg_run_with_its_index(tmp_path):
+    import torch
+
+    from torchrl_hcg.trainers import build_trainer
+    from torchrl_hcg.trainers.run import load_run
+
+    cfg = OmegaConf.create({
+        "seed": 3, "env": {"name": "PointMassGoal-v0"}, "replay": {"size": 2000, "kind": "hcg"},
+        "model": {"hidden": [16]}, "hcg": {"num_clusters": 4},
+        "trainer": {"epochs": 2, "cycles_per_epoch": 2, "updates_per_cycle": 3, "batch_size": 16, "test_episodes": 1},
+    })
+    OmegaConf.save(cfg, tmp_path / "config.yaml")
+    trained = build_trainer(cfg, run_dir=tmp_path)
+    trained.train()
+    trained.collector.shutdown()
+    saved = torch.load(tmp_path / "checkpoint" / "trainer.pt", weights_only=False)
+
+    trainer = load_run(tmp_path / "checkpoint")  # the run folder or its checkpoint/
+    try:
+        assert trainer.counters.env_steps == trained.counters.env_steps == 2 * 2 * 2 * 25  # epochs × cycles × episodes × T
+        assert len(trainer.replay_buffer) == len(trained.replay_buffer)
+        for (name, p), q in zip(trainer.policy.state_dict().items(), trained.policy.state_dict().values()):
+            assert torch.equal(p, q), name
+        assert saved["counters"]["env_steps"] == trainer.counters.env_steps
+        hook = next(h for h in trainer.hooks if hasattr(h, "rebuild"))
+        assert not hook.index.is_empty  # rebuilt from the restored buffer: the bound can be evaluated now
+        value, info = trainer.loss.next_state_value(trainer.replay_buffer.sample())
+        assert value.shape == (16,) and 0.0 <= float(info["hcg/neighbour_fraction"]) <= 1.0
+    finally:
+        trainer.collector.shutdown()
+
+
+def test_load_run_errors(tmp_path):
+    from torchrl_hcg.trainers.run import load_run
+
+    with pytest.raises(FileNotFoundError, match="no config.yaml"):
+        load_run(tmp_path)
+    OmegaConf.save(OmegaConf.create({"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 100},
+                                      "trainer": {"batch_size": 16}}),
+                   tmp_path / "config.yaml")
+    with pytest.raises(FileNotFoundError, match="No checkpoint"):
+        load_run(tmp_path)

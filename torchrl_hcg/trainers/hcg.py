@@ -71,11 +71,16 @@ class HCGHook:
     def after_extend(self, trainer: Any, episodes) -> None:
         self._episodes_since += episodes.shape[0]
         if self.index.is_empty or self._episodes_since >= self.rebuild_every:
-            self.index.rebuild(trainer.replay_buffer)
-            self.loss.invalidate_cache()
-            self._episodes_since = 0
-            self._stats["hcg/index_points"] = self.index.num_points
-            self._stats["hcg/index_build_s"] = self.index.last_build_s
+            self.rebuild(trainer)
+
+    def rebuild(self, trainer: Any) -> None:
+        """Rebuilds the neighbour index and its clusters from the trainer's buffer now
+        (after a reload, the index is derived data that is not checkpointed)."""
+        self.index.rebuild(trainer.replay_buffer)
+        self.loss.invalidate_cache()
+        self._episodes_since = 0
+        self._stats["hcg/index_points"] = self.index.num_points
+        self._stats["hcg/index_build_s"] = self.index.last_build_s
 
     def after_cycle(self, trainer: Any) -> None:
         self.loss.invalidate_cache()

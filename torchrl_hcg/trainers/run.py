@@ -15,6 +15,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_hcg.trainers.builder import build_trainer, validate_config
+from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer
 from torchrl_hcg.utils.run_logger import RunLogger
 
 logger = logging.getLogger("ddpg_hcg")
@@ -98,3 +99,59 @@ def train_from_config(
         run_logger.close()
     logger.info("run folder: %s (metrics.csv, metrics.jsonl, success_rate.png, checkpoint/)", run_dir)
     return history
+
+
+def load_run(
+    run_dir: str | Path,
+    overrides: Sequence[str] = ("env.num_workers=1",),
+    *,
+    rebuild_index: bool = True,
+) -> GoalDDPGTrainer:
+    """The trainer of a finished or interrupted run, restored from its last checkpoint, to
+    evaluate or inspect (its actor, critic, buffer, sampler and counters).
+
+    The run's saved ``config.yaml`` is used with ``overrides`` (``key=value``) on top: by
+    default one collector worker, since inspecting a run does not need the workers it
+    trained with. Nothing is logged or checkpointed to ``run_dir``. With
+    ``rebuild_index``, hooks that hold derived data (the HCG neighbour index) rebuild it
+    from the restored buffer, so the loss's bound can be evaluated at once. Call
+    ``trainer.collector.shutdown()`` when done.
+
+    Raises:
+        FileNotFoundError: if ``run_dir`` (or its ``checkpoint/``) has no ``config.yaml``
+            or no checkpoint.
+
+    Examples:
+        >>> import tempfile
+        >>> from omegaconf import OmegaConf
+        >>> d = tempfile.mkdtemp()
+        >>> cfg = OmegaConf.create({"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 2000},
+        ...     "model": {"hidden": [16]}, "trainer": {"epochs": 1, "cycles_per_epoch": 1, "updates_per_cycle": 2,
+        ...     "batch_size": 16, "test_episodes": 1}})
+        >>> OmegaConf.save(cfg, f"{d}/config.yaml")
+        >>> build_trainer(cfg, run_dir=d).train()[-1]["env_steps"]
+        50
+        >>> trainer = load_run(d)
+        >>> trainer.counters.env_steps, trainer.evaluate()["eval/success_rate"] >= 0.0
+        (50, True)
+        >>> trainer.collector.shutdown()
+    """
+    run_dir = Path(run_dir)
+    if run_dir.name == "checkpoint":
+        run_dir = run_dir.parent
+    if not (run_dir / "config.yaml").exists():
+        raise FileNotFoundError(f"load_run: no config.yaml in {run_dir} (not a run folder)")
+    cfg = OmegaConf.merge(OmegaConf.load(run_dir / "config.yaml"), OmegaConf.from_dotlist(list(overrides)))
+    cfg.resume = None
+    validate_config(cfg)
+    trainer = build_trainer(cfg)
+    try:
+        trainer.load_checkpoint(run_dir)
+    except FileNotFoundError:
+        trainer.collector.shutdown()
+        raise
+    if rebuild_index:
+        for hook in trainer.hooks:
+            if hasattr(hook, "rebuild"):
+                hook.rebuild(trainer)
+    return trainer
