@@ -57,7 +57,8 @@ def test_load_run_restores_an_hcg_run_with_its_index(tmp_path):
 
     trainer = load_run(tmp_path / "checkpoint")  # the run folder or its checkpoint/
     try:
-        assert trainer.counters.env_steps == trained.counters.env_steps == 2 * 2 * 2 * 25  # epochs × cycles × episodes × T
+        # epochs × cycles × episodes × T
+        assert trainer.counters.env_steps == trained.counters.env_steps == 2 * 2 * 2 * 25
         assert len(trainer.replay_buffer) == len(trained.replay_buffer)
         for (name, p), q in zip(trainer.policy.state_dict().items(), trained.policy.state_dict().values()):
             assert torch.equal(p, q), name
