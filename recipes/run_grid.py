@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     ap.add_argument("--order", default=ORDERS[0], choices=ORDERS,
                     help="seeds: every method at seed 0 first, then seed 1, ... (a stopped grid stays comparable)")
     ap.add_argument("--status", action="store_true",
-                    help="print each run's state (done/partial/started/todo, steps, success) and exit")
+                    help="print each run's state (done/partial/started/todo, steps, success, estimated minutes left) and exit")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         ap.error(str(err))
     runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order)
     if args.status:
-        print("\n".join(grid_status(runs)))
+        print("\n".join(grid_status(runs, jobs=args.jobs)))
         return 0
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))

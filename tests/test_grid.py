@@ -94,10 +94,34 @@ def test_grid_status_states(tmp_path):
         json.dumps({"env_steps": 20000.0, "eval/success_rate": 0.25, "wall_time": 90.0}) + "\n"
         + '{"env_steps": 3')  # a line being written: ignored
     lines = grid_status(runs)
-    assert lines[0].split() == ["run", "state", "env", "steps", "success", "wall", "min"]
-    assert [line.split() for line in lines[1:]] == [
-        ["T/her/seed0", "done", "-", "-", "-"],
-        ["T/hcg/seed0", "partial", "20,000", "0.25", "1.5"],
-        ["T/her/seed1", "started", "-", "-", "-"],
-        ["T/hcg/seed1", "todo", "-", "-", "-"],
+    assert lines[0].split() == ["run", "state", "env", "steps", "success", "wall", "min", "left", "min"]
+    assert [line.split() for line in lines[1:-1]] == [
+        ["T/her/seed0", "done", "-", "-", "-", "0"],
+        ["T/hcg/seed0", "partial", "20,000", "0.25", "1.5", "?"],
+        ["T/her/seed1", "started", "-", "-", "-", "?"],
+        ["T/hcg/seed1", "todo", "-", "-", "-", "?"],
     ]
+    assert lines[-1] == "left: ? (no finished run of hcg, her to go by)"
+
+
+def _metrics(run, *rows):
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    (run.run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_grid_status_estimates_minutes_left(tmp_path):
+    from torchrl_hcg.utils.grid import grid_status
+
+    runs = plan_grid(tmp_path, ["A", "B"], ["her"], [0, 1], order="methods")
+    a0, a1, b0, b1 = runs
+    assert [(r.task, r.seed) for r in runs] == [("A", 0), ("A", 1), ("B", 0), ("B", 1)]
+    # A/her/seed0 finished: 300k steps in 60 min
+    _metrics(a0, {"env_steps": 300_000.0, "eval/success_rate": 0.5, "wall_time": 3600.0})
+    (a0.run_dir / "DONE.json").write_text("{}")
+    # A/her/seed1 at 100k: 60 min x (1 - 100k / 300k) = 40 min left
+    _metrics(a1, {"env_steps": 100_000.0, "eval/success_rate": 0.0, "wall_time": 900.0})
+    lines = grid_status(runs, jobs=2)
+    left = [line.split()[-1] for line in lines[1:-1]]
+    # task B has no finished run: estimated from task A's (marked *)
+    assert left == ["0", "40", "60*", "60*"]
+    assert lines[-1] == "left: about 2.7 run-hours, 1.3 h at 2 at a time (* estimated from other tasks)"

@@ -124,30 +124,64 @@ def plan_grid(
     ]
 
 
-def grid_status(runs: Sequence[GridRun]) -> list[str]:
+def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
     """One line per run: ``done``, ``partial`` (a checkpoint to resume from), ``started``
     (a folder, no checkpoint yet) or ``todo``, with its last logged env steps, evaluation
     success and wall-clock, for watching a long grid (``run_grid.py --status``).
+
+    The ``left min`` column estimates each unfinished run's remaining minutes from the
+    finished runs of the same task and method: their mean final ``wall_time`` times the
+    share of their env steps this run has still to go. It is marked ``*`` when only the
+    method's runs on other tasks are there to go by, and ``?`` with none. A last line sums the estimate, also divided
+    by ``jobs`` runs at a time.
 
     Examples:
         >>> import tempfile
         >>> root = tempfile.mkdtemp()
         >>> for line in grid_status(plan_grid(root, ["T"], ["her"], [0])): print(line)
-        run         state     env steps  success  wall min
-        T/her/seed0 todo              -        -         -
+        run         state     env steps  success  wall min  left min
+        T/her/seed0 todo              -        -         -         ?
+        left: ? (no finished run of her to go by)
     """
     names = [f"{run.task}/{run.method}/seed{run.seed}" for run in runs]
-    w = max([3, *map(len, names)])
-    lines = [f"{'run':<{w}} {'state':<8} {'env steps':>10} {'success':>8} {'wall min':>9}"]
-    for run, name in zip(runs, names):
+    last = []
+    for run in runs:
         path = run.run_dir / "metrics.jsonl"
         rows = read_metrics(path) if path.exists() else []
-        row = rows[-1] if rows else {}
+        last.append(rows[-1] if rows else {})
+    finished: dict[tuple[str, str], list[tuple[float, float]]] = {}  # (wall min, env steps) of done runs
+    for run, row in zip(runs, last):
+        if run.done and "wall_time" in row and row.get("env_steps"):
+            finished.setdefault((run.task, run.method), []).append((row["wall_time"] / 60, row["env_steps"]))
+    w = max([3, *map(len, names)])
+    lines = [f"{'run':<{w}} {'state':<8} {'env steps':>10} {'success':>8} {'wall min':>9} {'left min':>9}"]
+    total, unknown = 0.0, []
+    for run, name, row in zip(runs, names, last):
         state = "done" if run.done else "partial" if run.resumable else "started" if run.run_dir.exists() else "todo"
         steps = f"{int(row['env_steps']):,}" if "env_steps" in row else "-"
         success = f"{row['eval/success_rate']:.2f}" if row.get("eval/success_rate") is not None else "-"
         wall = f"{row['wall_time'] / 60:.1f}" if "wall_time" in row else "-"
-        lines.append(f"{name:<{w}} {state:<8} {steps:>10} {success:>8} {wall:>9}")
+        if run.done:
+            left = "0"
+        else:
+            same = finished.get((run.task, run.method))
+            ref = same or [m for (_, meth), ms in finished.items() if meth == run.method for m in ms]
+            if not ref:
+                left = "?"
+                unknown.append(run.method)
+            else:
+                ref_wall = sum(m for m, _ in ref) / len(ref)
+                ref_steps = sum(n for _, n in ref) / len(ref)
+                est = ref_wall * max(0.0, 1.0 - row.get("env_steps", 0.0) / ref_steps)
+                total += est
+                left = f"{est:.0f}" + ("" if same else "*")
+        lines.append(f"{name:<{w}} {state:<8} {steps:>10} {success:>8} {wall:>9} {left:>9}")
+    if unknown:
+        missing = ", ".join(sorted(set(unknown)))
+        lines.append(f"left: ? (no finished run of {missing} to go by)")
+    else:
+        lines.append(f"left: about {total / 60:.1f} run-hours, {total / 60 / max(1, jobs):.1f} h at {jobs} at a time"
+                     + (" (* estimated from other tasks)" if any(line.endswith("*") for line in lines) else ""))
     return lines
 
 
