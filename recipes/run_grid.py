@@ -37,7 +37,8 @@ def main(argv=None) -> int:
     ap.add_argument("--order", default=ORDERS[0], choices=ORDERS,
                     help="seeds: every method at seed 0 first, then seed 1, ... (a stopped grid stays comparable)")
     ap.add_argument("--status", action="store_true",
-                    help="print each run's state (done/partial/started/todo, steps, success, estimated minutes left) and exit")
+                    help="print each run's state (done/partial/started/todo, steps, success, "
+                         "estimated minutes left) and exit")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
