@@ -173,6 +173,23 @@ class HCGSampler(HERSampler):
         valid = clusters >= 0
         self._he_counts += torch.bincount(clusters[valid], minlength=k)
 
+    @property
+    def hindsight_counts(self) -> torch.Tensor:
+        """Cluster histogram ``LongTensor[K]`` of the relabelled experiences drawn since the
+        last curriculum update (or :meth:`reset_hindsight_counts`): ``p_he`` before smoothing."""
+        k = self.index.index.num_clusters
+        if self._he_counts is None or self._he_counts.numel() != k:
+            return torch.zeros(k, dtype=torch.long)
+        return self._he_counts.clone()
+
+    @hindsight_counts.setter
+    def hindsight_counts(self, counts: torch.Tensor | None) -> None:
+        self._he_counts = None if counts is None else torch.as_tensor(counts, dtype=torch.long).clone()
+
+    def reset_hindsight_counts(self) -> None:
+        """Starts a new ``p_he`` histogram (as a curriculum update does)."""
+        self._he_counts = None
+
     # ------------------------------------------------------------------ curriculum
     def update_curriculum(self, valid_goal_features: torch.Tensor, valid_clusters: torch.Tensor) -> dict[str, float]:
         """One step of Eq. 8: skew ``p_ve`` (of the valid experiences) with the ``p_he``

@@ -144,12 +144,19 @@ class HCGDDPGLoss(GoalDDPGLoss):
 
     # ------------------------------------------------------------------ Eq. 6
     @torch.no_grad()
-    def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+    def bound_terms(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
+        """The per-transition terms of Eq. 6 for the next states of ``tensordict`` ``[B]``:
+        ``value`` (the bootstrap value used), ``q_policy`` (``Q'(s', g, π'(s', g))``),
+        ``replaced`` (``value`` comes from the bound), ``has_neighbours``, ``F`` (Eq. 4),
+        ``bound`` (Eq. 6's second case) and the neighbours' ``mask`` ``[B, n]``, to see
+        which transitions the bound acts on."""
         nxt = tensordict.get("next")
         q_policy = self._target_actor_value(nxt)
-        zero = torch.zeros(())
         if self.index.is_empty:
-            return q_policy, {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
+            none = torch.zeros(q_policy.shape, dtype=torch.bool)
+            return {"value": q_policy, "q_policy": q_policy, "replaced": none, "has_neighbours": none,
+                    "F": torch.full_like(q_policy, float("inf")), "bound": torch.full_like(q_policy, float("-inf")),
+                    "mask": none.unsqueeze(-1)}
         nb = self.index.query(nxt, gather=False)
         mask, ids, dist = nb["mask"], nb["index"], nb["distance"]
         q_nb_pi = torch.zeros(mask.shape)
@@ -162,16 +169,27 @@ class HCGDDPGLoss(GoalDDPGLoss):
         value, replaced = hcg_next_value(q_policy, F, bound, has_nb, self.eps2, self.bound_mode)
         if not self.use_bound:
             value, replaced = q_policy, torch.zeros_like(replaced)
+        return {"value": value, "q_policy": q_policy, "replaced": replaced, "has_neighbours": has_nb,
+                "F": F, "bound": bound, "mask": mask}
+
+    @torch.no_grad()
+    def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        zero = torch.zeros(())
+        if self.index.is_empty:
+            q_policy = self._target_actor_value(tensordict.get("next"))
+            return q_policy, {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
+        terms = self.bound_terms(tensordict)
+        q_policy, F, bound, has_nb, mask = (terms[k] for k in ("q_policy", "F", "bound", "has_neighbours", "mask"))
         finite_F = F[has_nb & torch.isfinite(F)]
         info = {
-            "hcg/replaced_fraction": replaced.float().mean(),
+            "hcg/replaced_fraction": terms["replaced"].float().mean(),
             "hcg/neighbour_fraction": has_nb.float().mean(),
             "hcg/mean_neighbours": mask.sum(-1).float().mean(),
             "hcg/mean_F": finite_F.mean() if finite_F.numel() else torch.tensor(float("nan")),
             "hcg/unfamiliar_fraction": (has_nb & (self.eps2 >= F)).float().mean(),
             "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else torch.tensor(float("nan")),
         }
-        return value, info
+        return terms["value"], info
 
     @torch.no_grad()
     def validity(self, points: TensorDictBase, exclude: torch.Tensor | None = None) -> torch.Tensor:
