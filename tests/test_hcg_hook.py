@@ -65,3 +65,28 @@ def test_hook_rebuilds_lazily_and_resume_restores_curriculum(tmp_path):
     assert torch.equal(resumed.replay_buffer.sampler.curriculum.log_prob(probe), lp)
     resumed.train()
     assert resumed.hooks[0].index.num_points > 0 and resumed.counters.epoch == 2
+
+
+def test_p_ve_from_hindsight_points_only():
+    import pytest
+
+    trainer = build_trainer(_cfg(hcg={"p_ve_points": "hindsight"}, epochs=1, cycles_per_epoch=2, updates_per_cycle=2))
+    hook = trainer.hooks[0]
+    for _ in range(3):
+        trainer.collect()
+    trainer.replay_buffer.sample()
+    index = hook.index
+    assert index.is_hindsight.any() and (~index.is_hindsight).any()
+    # mark the original-goal points: none of them may reach p_ve
+    index.index.payload["goal_feature"][~index.is_hindsight] = 1e6
+    seen = []
+    original_update = hook.sampler.update_curriculum
+    hook.sampler.update_curriculum = lambda feats, clusters: seen.append(feats.clone()) or original_update(feats, clusters)
+    hook.min_valid = 10**9  # the fallback (too few valid points) must keep to hindsight points as well
+    hook.update_curriculum()
+    assert len(seen) == 1 and len(seen[0]) > 0
+    assert bool((seen[0] < 1e6).all())
+    with pytest.raises(ValueError, match="p_ve_points"):
+        build_trainer(_cfg(hcg={"p_ve_points": "both"}, epochs=1))
+    with pytest.raises(ValueError, match="hindsight_fraction is 0"):
+        build_trainer(_cfg(hcg={"p_ve_points": "hindsight", "hindsight_fraction": 0.0}, epochs=1))

@@ -29,6 +29,9 @@ def test_indexed_set_holds_original_and_hindsight_goals():
     assert bool((her["desired_goal"][:, 1] >= her["observation"][:, 1] + 1).all())
     assert torch.equal(p["goal_feature"], p["desired_goal"] - p["achieved_goal"])
     assert idx.version == 1
+    # is_hindsight marks exactly the points under hindsight goals
+    assert idx.is_hindsight.shape == (idx.num_points,)
+    assert torch.equal(idx.is_hindsight, p["desired_goal"][:, 0] != -100)
 
 
 def test_empty_and_tiny_buffers():

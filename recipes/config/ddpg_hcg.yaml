@@ -54,6 +54,7 @@ hcg:
   validity_points: 4096   # indexed experiences whose F is evaluated per curriculum update
   max_index_points: 100000
   hindsight_fraction: 0.5 # share of indexed points under build-time hindsight goals
+  p_ve_points: all        # all: p_ve counts every valid indexed point (paper) | hindsight: hindsight-goal points only
   num_candidates: 8       # SIR candidates per relabelled transition
   neighbour_dtype: bfloat16  # bfloat16 | float32 for the neighbours' forward passes
   candidate_factor: 4     # FAISS candidates per neighbour, reranked by Eq. 3

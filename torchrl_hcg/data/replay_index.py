@@ -91,6 +91,7 @@ class ReplayNeighbourIndex:
         self.generator = generator
         self.version = 0
         self.last_build_s = 0.0
+        self.is_hindsight = torch.zeros(0, dtype=torch.bool)
 
     # ------------------------------------------------------------------ features
     def goal_feature(self, desired_goal: torch.Tensor, achieved_goal: torch.Tensor) -> torch.Tensor:
@@ -124,6 +125,7 @@ class ReplayNeighbourIndex:
         storage = replay_buffer.storage
         if len(storage) == 0:
             self.index.build(torch.zeros(0, self.normalizer.obs_dim), torch.zeros(0, self.normalizer.goal_dim))
+            self.is_hindsight = torch.zeros(0, dtype=torch.bool)
             self.version += 1
             return
         n_eps, T = _episode_shape(storage)
@@ -144,6 +146,7 @@ class ReplayNeighbourIndex:
         data.set("goal_feature", self.goal_feature(data["desired_goal"], data["achieved_goal"]))
         s, gf = self.features(data["observation"], data["desired_goal"], data["achieved_goal"])
         self.index.build(s, gf, data)
+        self.is_hindsight = torch.arange(m) < n_her
         self.version += 1
         self.last_build_s = time.perf_counter() - t0
         logger.debug("HCG index rebuilt: %d points, %d clusters, %.2fs", m, self.index.num_clusters, self.last_build_s)

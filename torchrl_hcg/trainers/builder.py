@@ -29,7 +29,7 @@ from torchrl_hcg.objectives.bounds import BOUND_MODES
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
 from torchrl_hcg.objectives.hcg import HCGDDPGLoss
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer, LoopConfig
-from torchrl_hcg.trainers.hcg import HCGHook
+from torchrl_hcg.trainers.hcg import P_VE_POINTS, HCGHook
 
 logger = logging.getLogger(__name__)
 
@@ -112,7 +112,11 @@ def validate_config(cfg: Any) -> None:
         raise ValueError(
             f"Config field model.goal_input={goal_input!r} is unknown; expected one of {list(GOAL_INPUTS)}."
         )
-    for field, allowed in (("hcg.bound_mode", BOUND_MODES), ("hcg.neighbour_dtype", ("bfloat16", "float32"))):
+    for field, allowed in (
+        ("hcg.bound_mode", BOUND_MODES),
+        ("hcg.neighbour_dtype", ("bfloat16", "float32")),
+        ("hcg.p_ve_points", P_VE_POINTS),
+    ):
         value = _get(cfg, field, allowed[0])
         if value not in allowed:
             raise ValueError(f"Config field {field}={value!r} is unknown; expected one of {list(allowed)}.")
@@ -347,6 +351,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         rebuild_every=int(h("rebuild_every", 50)),
         curriculum_every=int(h("curriculum_every", 10)),
         validity_points=int(h("validity_points", 4096)),
+        p_ve_points=str(h("p_ve_points", "all")),
         generator=torch.Generator().manual_seed(seed + 2),
     )
     return {

@@ -12,6 +12,8 @@ from torchrl_hcg.objectives.hcg import HCGDDPGLoss
 
 logger = logging.getLogger(__name__)
 
+P_VE_POINTS = ("all", "hindsight")
+
 
 class HCGHook:
     """Keeps the HCG index, value cache and curriculum in step with training.
@@ -35,6 +37,10 @@ class HCGHook:
         validity_points: indexed experiences whose F is evaluated per curriculum update.
         min_valid: with fewer valid experiences, all evaluated ones are used (early
             training, when few neighbourhoods are explored yet).
+        p_ve_points: which indexed experiences ``p_ve`` counts: ``"all"`` (default, as
+            the paper's buffer holds them: under original and hindsight goals) or
+            ``"hindsight"`` (only those under hindsight goals, which the curriculum's
+            draws from an episode's future can reach; see ``docs/method.md``).
     """
 
     def __init__(
@@ -47,6 +53,7 @@ class HCGHook:
         curriculum_every: int = 10,
         validity_points: int = 4096,
         min_valid: int = 256,
+        p_ve_points: str = "all",
         generator: torch.Generator | None = None,
     ) -> None:
         for name, v in (
@@ -63,6 +70,11 @@ class HCGHook:
         self.curriculum_every = curriculum_every
         self.validity_points = validity_points
         self.min_valid = min_valid
+        if p_ve_points not in P_VE_POINTS:
+            raise ValueError(f"hcg.p_ve_points must be one of {P_VE_POINTS}, got {p_ve_points!r}.")
+        if p_ve_points == "hindsight" and index.hindsight_fraction == 0:
+            raise ValueError("hcg.p_ve_points='hindsight' needs indexed hindsight points: hcg.hindsight_fraction is 0.")
+        self.p_ve_points = p_ve_points
         self.generator = generator
         self._episodes_since = 0
         self._cycles = 0
@@ -98,10 +110,12 @@ class HCGHook:
         points = self.index.index.payload[pick]
         valid = self.loss.validity(points, exclude=pick)
         self._stats["hcg/valid_fraction"] = valid.float().mean().item()
-        if int(valid.sum()) < self.min_valid:
-            valid = torch.ones_like(valid)
-        clusters = self.index.index.cluster_of_points[pick][valid]
-        stats = self.sampler.update_curriculum(points["goal_feature"][valid], clusters)
+        eligible = self.index.is_hindsight[pick] if self.p_ve_points == "hindsight" else torch.ones_like(valid)
+        keep = valid & eligible
+        if int(keep.sum()) < self.min_valid:
+            keep = eligible
+        clusters = self.index.index.cluster_of_points[pick][keep]
+        stats = self.sampler.update_curriculum(points["goal_feature"][keep], clusters)
         self._stats.update(stats)
 
     def metrics(self) -> dict[str, float]:

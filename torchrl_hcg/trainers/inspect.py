@@ -89,10 +89,8 @@ def curriculum_sources(
     if index.is_empty:
         raise ValueError("the HCG index is empty: restore the run with load_run(..., rebuild_index=True)")
     m, k = index.num_points, index.index.num_clusters
-    n_her = int(round(m * index.hindsight_fraction))  # the first n_her points carry hindsight goals
     clusters = index.index.cluster_of_points
-    original = torch.zeros(m, dtype=torch.bool)
-    original[n_her:] = True
+    original = ~index.is_hindsight
     pick = torch.randperm(m, generator=generator)[: min(points, m)]
     valid = trainer.loss.validity(index.index.payload[pick], exclude=pick)
 
