@@ -124,4 +124,8 @@ def test_grid_status_estimates_minutes_left(tmp_path):
     left = [line.split()[-1] for line in lines[1:-1]]
     # task B has no finished run: estimated from task A's (marked *)
     assert left == ["0", "40", "60*", "60*"]
-    assert lines[-1] == "left: about 2.7 run-hours, 1.3 h at 2 at a time (* estimated from other tasks)"
+    assert lines[-1] == ("left: about 2.7 run-hours, 1.3 h at 2 at a time "
+                         "(* estimated from other tasks or the base method)")
+    variant = plan_grid(tmp_path, ["A"], ["her"], [0], vary={"trainer.x": ["1"]})
+    assert [r.method for r in variant] == ["her", "her,trainer.x=1"]
+    assert grid_status(variant)[2].split()[-1] == "60*"  # the variant goes by its base method

@@ -81,7 +81,12 @@ def test_p_ve_from_hindsight_points_only():
     index.index.payload["goal_feature"][~index.is_hindsight] = 1e6
     seen = []
     original_update = hook.sampler.update_curriculum
-    hook.sampler.update_curriculum = lambda feats, clusters: seen.append(feats.clone()) or original_update(feats, clusters)
+
+    def spy(feats, clusters):
+        seen.append(feats.clone())
+        return original_update(feats, clusters)
+
+    hook.sampler.update_curriculum = spy
     hook.min_valid = 10**9  # the fallback (too few valid points) must keep to hindsight points as well
     hook.update_curriculum()
     assert len(seen) == 1 and len(seen[0]) > 0

@@ -132,7 +132,8 @@ def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
     The ``left min`` column estimates each unfinished run's remaining minutes from the
     finished runs of the same task and method: their mean final ``wall_time`` times the
     share of their env steps this run has still to go. It is marked ``*`` when only the
-    method's runs on other tasks are there to go by, and ``?`` with none. A last line sums the estimate, also divided
+    method's runs on other tasks (or, for an ablation variant, its base method's runs)
+    are there to go by, and ``?`` with none. A last line sums the estimate, also divided
     by ``jobs`` runs at a time.
 
     Examples:
@@ -165,7 +166,10 @@ def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
             left = "0"
         else:
             same = finished.get((run.task, run.method))
-            ref = same or [m for (_, meth), ms in finished.items() if meth == run.method for m in ms]
+            base = run.method.split(",")[0]  # an ablation variant goes by its method's runs
+            ref = (same or [m for (_, meth), ms in finished.items() if meth == run.method for m in ms]
+                   or finished.get((run.task, base))
+                   or [m for (_, meth), ms in finished.items() if meth == base for m in ms])
             if not ref:
                 left = "?"
                 unknown.append(run.method)
@@ -180,8 +184,9 @@ def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
         missing = ", ".join(sorted(set(unknown)))
         lines.append(f"left: ? (no finished run of {missing} to go by)")
     else:
+        marked = any(line.endswith("*") for line in lines)
         lines.append(f"left: about {total / 60:.1f} run-hours, {total / 60 / max(1, jobs):.1f} h at {jobs} at a time"
-                     + (" (* estimated from other tasks)" if any(line.endswith("*") for line in lines) else ""))
+                     + (" (* estimated from other tasks or the base method)" if marked else ""))
     return lines
 
 
