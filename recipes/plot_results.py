@@ -31,6 +31,8 @@ def main(argv=None) -> int:
     ap.add_argument("--budgets", type=float, nargs="*", default=[25_000, 50_000, 100_000, 200_000])
     ap.add_argument("--window", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                     help="also print each seed's mean success over evaluations in (LO, HI]")
+    ap.add_argument("--seeds", type=int, nargs="*", default=None,
+                    help="only the seed<k> folders of these seeds (e.g. those every method finished)")
     ap.add_argument("--tasks", nargs="*", default=None, help="only these tasks")
     ap.add_argument("--methods", nargs="*", default=None, help="Figure 2 methods (default: all but ablation variants)")
     ap.add_argument("--ablation", nargs="*", default=[], help="keys of Figure 3, e.g. hcg.lipschitz hcg.num_clusters")
@@ -40,7 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--metrics-out", default=None, help="metrics PNG (default: OUT with _metrics)")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"])
     args = ap.parse_args(argv)
-    all_runs = load_runs(args.root)
+    all_runs = load_runs(args.root, seeds=args.seeds)
     runs = {k: v for k, v in all_runs.items()
             if (args.tasks is None or k[0] in args.tasks)
             and (k[1] in args.methods if args.methods else "," not in k[1])}

@@ -107,3 +107,10 @@ def test_plot_results_script_metrics_and_window(tmp_path):
     assert (tmp_path / "f2_metrics.png").exists()
     bad = subprocess.run(base + ["--metrics", "hcg/entropy_p_he"], capture_output=True, text=True)
     assert bad.returncode != 0 and "hcg/entropy_p_he" in bad.stderr and "eval/success_rate" in bad.stderr
+
+
+def test_load_runs_seed_filter(tmp_path):
+    for seed, v in ((0, 0.1), (1, 0.2), (2, 0.3)):
+        _write(tmp_path, "T", "her", seed, [v])
+    assert [rows[0]["eval/success_rate"] for rows in load_runs(tmp_path, seeds=[0, 2])[("T", "her")]] == [0.1, 0.3]
+    assert len(load_runs(tmp_path)[("T", "her")]) == 3

@@ -63,11 +63,17 @@ def read_metrics(path: str | os.PathLike) -> list[dict]:
     return rows
 
 
-def load_runs(root: str | os.PathLike) -> dict[tuple[str, str], list[list[dict]]]:
-    """Reads ``root/<task>/<method>/<seed>/metrics.jsonl`` into ``{(task, method): [rows per seed]}``."""
+def load_runs(
+    root: str | os.PathLike, seeds: Sequence[int] | None = None
+) -> dict[tuple[str, str], list[list[dict]]]:
+    """Reads ``root/<task>/<method>/<seed>/metrics.jsonl`` into ``{(task, method): [rows per seed]}``;
+    with ``seeds``, only the folders ``seed<k>`` for those ``k``."""
     runs: dict[tuple[str, str], list[list[dict]]] = {}
+    keep = None if seeds is None else {f"seed{k}" for k in seeds}
     for path in sorted(Path(root).glob("*/*/*/metrics.jsonl")):
         task, method = path.parts[-4], path.parts[-3]
+        if keep is not None and path.parts[-2] not in keep:
+            continue
         rows = read_metrics(path)
         if rows:
             runs.setdefault((task, method), []).append(rows)
