@@ -255,7 +255,7 @@ def hcg_next_value(
     if has_neighbours.dtype != torch.bool:
         raise TypeError(f"has_neighbours must be a bool tensor, got {has_neighbours.dtype}.")
     check_bound_mode(mode)
-    replaced = (eps2 >= F) & has_neighbours
+    replaced = (F <= eps2) & has_neighbours
     if mode == "max":
         replaced = replaced & (bound > q_policy)
     value = torch.where(replaced, bound, q_policy)

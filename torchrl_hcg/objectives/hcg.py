@@ -174,11 +174,10 @@ class HCGDDPGLoss(GoalDDPGLoss):
 
     @torch.no_grad()
     def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        zero = torch.zeros(())
-        if self.index.is_empty:
-            q_policy = self._target_actor_value(tensordict.get("next"))
-            return q_policy, {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
         terms = self.bound_terms(tensordict)
+        if self.index.is_empty:
+            zero = torch.zeros(())
+            return terms["value"], {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
         q_policy, F, bound, has_nb, mask = (terms[k] for k in ("q_policy", "F", "bound", "has_neighbours", "mask"))
         finite_F = F[has_nb & torch.isfinite(F)]
         info = {
@@ -186,7 +185,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
             "hcg/neighbour_fraction": has_nb.float().mean(),
             "hcg/mean_neighbours": mask.sum(-1).float().mean(),
             "hcg/mean_F": finite_F.mean() if finite_F.numel() else torch.tensor(float("nan")),
-            "hcg/unfamiliar_fraction": (has_nb & (self.eps2 >= F)).float().mean(),
+            "hcg/unfamiliar_fraction": (has_nb & (F <= self.eps2)).float().mean(),
             "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else torch.tensor(float("nan")),
         }
         return terms["value"], info
@@ -202,4 +201,4 @@ class HCGDDPGLoss(GoalDDPGLoss):
         if mask.any():
             q_nb[mask], _ = self.neighbour_values(nb["index"][mask])
         F = likelihood(q_self, q_nb, mask)
-        return mask.any(-1) & (self.eps2 < F)
+        return mask.any(-1) & (F > self.eps2)

@@ -154,9 +154,13 @@ def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
     for run, row in zip(runs, last):
         if run.done and "wall_time" in row and row.get("env_steps"):
             finished.setdefault((run.task, run.method), []).append((row["wall_time"] / 60, row["env_steps"]))
+
+    def on_any_task(method: str) -> list[tuple[float, float]]:
+        return [m for (_, meth), ms in finished.items() if meth == method for m in ms]
+
     w = max([3, *map(len, names)])
     lines = [f"{'run':<{w}} {'state':<8} {'env steps':>10} {'success':>8} {'wall min':>9} {'left min':>9}"]
-    total, unknown = 0.0, []
+    total, unknown, marked = 0.0, [], False
     for run, name, row in zip(runs, names, last):
         state = "done" if run.done else "partial" if run.resumable else "started" if run.run_dir.exists() else "todo"
         steps = f"{int(row['env_steps']):,}" if "env_steps" in row else "-"
@@ -167,9 +171,7 @@ def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
         else:
             same = finished.get((run.task, run.method))
             base = run.method.split(",")[0]  # an ablation variant goes by its method's runs
-            ref = (same or [m for (_, meth), ms in finished.items() if meth == run.method for m in ms]
-                   or finished.get((run.task, base))
-                   or [m for (_, meth), ms in finished.items() if meth == base for m in ms])
+            ref = same or on_any_task(run.method) or finished.get((run.task, base)) or on_any_task(base)
             if not ref:
                 left = "?"
                 unknown.append(run.method)
@@ -178,13 +180,13 @@ def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
                 ref_steps = sum(n for _, n in ref) / len(ref)
                 est = ref_wall * max(0.0, 1.0 - row.get("env_steps", 0.0) / ref_steps)
                 total += est
+                marked = marked or not same
                 left = f"{est:.0f}" + ("" if same else "*")
         lines.append(f"{name:<{w}} {state:<8} {steps:>10} {success:>8} {wall:>9} {left:>9}")
     if unknown:
         missing = ", ".join(sorted(set(unknown)))
         lines.append(f"left: ? (no finished run of {missing} to go by)")
     else:
-        marked = any(line.endswith("*") for line in lines)
         lines.append(f"left: about {total / 60:.1f} run-hours, {total / 60 / max(1, jobs):.1f} h at {jobs} at a time"
                      + (" (* estimated from other tasks or the base method)" if marked else ""))
     return lines

@@ -84,7 +84,7 @@ def window_table(
     """Markdown table rows: per ``(task, method)``, each seed's mean of ``y`` over the
     evaluations with ``lo < x <= hi`` (a late window smooths 10-episode evaluations), and
     the mean ± std of those over seeds. A seed is counted only if it reached ``hi``; the
-    others are listed as ``–`` and the count says how many were used (``(1/2)``).
+    others are listed as ``–`` and the seeds column says how many were used (``2/3``).
 
     Raises:
         ValueError: if ``hi <= lo``.
