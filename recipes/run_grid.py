@@ -9,8 +9,9 @@ Each run lands in ROOT/<task>/<method>/seed<k> (metrics.csv, metrics.jsonl, conf
 checkpoint/). Run the same command again after an interruption: finished runs are
 skipped and interrupted ones resume from their last checkpoint. Everything after ``--``
 is passed to every run as hydra overrides. ``--jobs`` defaults to the number of cores.
-``--vary KEY=V1,V2`` adds one-at-a-time ablation runs (Figure 3) in
-ROOT/<task>/<method>,KEY=V/seed<k>. At the end the script writes Figure 2 (and Figure 3 with
+``--export DEST`` copies the finished runs' small files (no checkpoints) into DEST, a
+folder to commit that plot_results.py reads like ROOT. ``--vary KEY=V1,V2`` adds
+one-at-a-time ablation runs (Figure 3) in ROOT/<task>/<method>,KEY=V/seed<k>. At the end the script writes Figure 2 (and Figure 3 with
 ``--vary``) into ROOT and logs them to an offline wandb run in ROOT/figures.
 """
 from __future__ import annotations
@@ -20,7 +21,7 @@ import logging
 import os
 from pathlib import Path
 
-from torchrl_hcg.utils.grid import ORDERS, applies_to, grid_status, parse_vary, plan_grid, run_grid
+from torchrl_hcg.utils.grid import ORDERS, applies_to, export_runs, grid_status, parse_vary, plan_grid, run_grid
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
 
 RECIPE = Path(__file__).resolve().parent / "ddpg_hcg.py"
@@ -39,6 +40,9 @@ def main(argv=None) -> int:
     ap.add_argument("--status", action="store_true",
                     help="print each run's state (done/partial/started/todo, steps, success, "
                          "estimated minutes left) and exit")
+    ap.add_argument("--export", metavar="DEST", default=None,
+                    help="copy the finished runs' metrics, config and DONE.json (no checkpoints) into "
+                         "DEST/<task>/<method>/seed<k>, a folder to commit, and exit")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
@@ -52,6 +56,10 @@ def main(argv=None) -> int:
     runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order)
     if args.status:
         print("\n".join(grid_status(runs, jobs=args.jobs)))
+        return 0
+    if args.export:
+        written = export_runs(runs, args.export)
+        logging.info("exported %d of %d runs (the finished ones) to %s", len(written), len(runs), args.export)
         return 0
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))

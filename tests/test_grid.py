@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from torchrl_hcg.utils.grid import plan_grid
+from torchrl_hcg.utils.plotting import load_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -35,6 +36,16 @@ def test_grid_runs_skips_finished_and_resumes(tmp_path):
         assert r.done and (r.run_dir / "metrics.csv").exists() and (r.run_dir / "config.yaml").exists()
         assert _steps(r.run_dir) == [100]  # 2 cycles × 2 episodes × T=25
     assert (tmp_path / "figure2_success.png").exists()
+
+    # export the finished runs' small files: a grid pointed at the export skips them all
+    dest = tmp_path.parent / (tmp_path.name + "_export")
+    out = subprocess.run([sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path),
+                          "--tasks", "PointMassGoal-v0", "--methods", "her", "hcg", "--seeds", "0", "1",
+                          "--export", str(dest)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "exported 4 of 4 runs" in out.stderr, out.stderr[-3000:]
+    exported = plan_grid(dest, ["PointMassGoal-v0"], ["her", "hcg"], [0, 1])
+    assert all(r.done and not (r.run_dir / "checkpoint").exists() for r in exported)
+    assert load_runs(dest) == load_runs(tmp_path)
 
     # interrupt one run: it has a checkpoint at epoch 1 but no DONE marker; ask for 2 epochs
     victim = runs[3]

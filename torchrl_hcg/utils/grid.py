@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -17,6 +18,8 @@ from torchrl_hcg.utils.plotting import read_metrics
 logger = logging.getLogger(__name__)
 
 DONE = "DONE.json"
+# what export_runs keeps of a finished run: its curves, its resolved config and the command
+EXPORT_FILES = ("metrics.jsonl", "metrics.csv", "config.yaml", DONE)
 ORDERS = ("seeds", "methods")  # plan_grid: seed by seed (every method at a seed first) | method by method
 
 
@@ -206,6 +209,41 @@ def run_command(run: GridRun, recipe: str | os.PathLike, overrides: Sequence[str
         cmd += [f"env.name={run.task}", f"replay.kind={run.kind}", f"seed={run.seed}",
                 f"logger.run_dir={_quote(run.run_dir)}", *run.overrides]
     return cmd + [*overrides, "logger.progress=false"]
+
+
+def export_runs(runs: Sequence[GridRun], dest: str | os.PathLike) -> list[Path]:
+    """Copies the small files of every finished run (``EXPORT_FILES``: metrics, resolved
+    config, ``DONE.json`` with the command and seconds) into ``dest/<task>/<method>/seed<k>``,
+    leaving out checkpoints (hundreds of MB, the replay buffer) and logger folders.
+
+    ``dest`` is a folder to commit: :func:`~torchrl_hcg.utils.plotting.load_runs` and
+    ``recipes/plot_results.py`` read it like a grid root, and a grid pointed at it skips its
+    runs as finished. Unfinished runs are not copied; a run already in ``dest`` is replaced.
+    Returns the destination folders written.
+
+    Examples:
+        >>> import tempfile
+        >>> src, dst = tempfile.mkdtemp(), tempfile.mkdtemp()
+        >>> done, todo = plan_grid(src, ["T"], ["her"], [0, 1])
+        >>> done.run_dir.mkdir(parents=True)
+        >>> for name in EXPORT_FILES + ("checkpoint",):
+        ...     _ = (done.run_dir / name).write_text("{}")
+        >>> [p.relative_to(dst).as_posix() for p in export_runs([done, todo], dst)]
+        ['T/her/seed0']
+        >>> sorted(p.name for p in (Path(dst) / "T" / "her" / "seed0").iterdir())
+        ['DONE.json', 'config.yaml', 'metrics.csv', 'metrics.jsonl']
+    """
+    written = []
+    for run in runs:
+        if not run.done:
+            continue
+        out = Path(dest) / run.task / run.method / f"seed{run.seed}"
+        out.mkdir(parents=True, exist_ok=True)
+        for name in EXPORT_FILES:
+            if (run.run_dir / name).exists():
+                shutil.copy2(run.run_dir / name, out / name)
+        written.append(out)
+    return written
 
 
 def run_grid(
