@@ -12,7 +12,8 @@ is passed to every run as hydra overrides. ``--jobs`` defaults to the number of 
 ``--export DEST`` copies the finished runs' small files (no checkpoints) into DEST, a
 folder to commit that plot_results.py reads like ROOT. ``--vary KEY=V1,V2`` adds
 one-at-a-time ablation runs (Figure 3) in ROOT/<task>/<method>,KEY=V/seed<k>. At the end
-the script writes Figure 2 (and Figure 3 with ``--vary``) into ROOT and logs them to an offline wandb run in ROOT/figures.
+the script writes Figure 2 (and Figure 3 with ``--vary``) into ROOT and logs them to an
+offline wandb run in ROOT/figures.
 """
 from __future__ import annotations
 
