@@ -67,6 +67,36 @@ def test_checkpoint_round_trip(tmp_path):
     assert resumed.counters.epoch == 2 and resumed.counters.env_steps == 2 * trainer.counters.env_steps
 
 
+def _first_goals(trainer, rows):
+    return trainer.replay_buffer.storage._storage["desired_goal"][rows, 0]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_resume_evaluates_the_same_episodes_and_does_not_replay_training_goals(tmp_path, workers):
+    from torchrl_hcg.envs import env_rng_state
+
+    small = {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 2, "test_episodes": 3}
+    def cfg(**t):
+        return {**_cfg(**{**small, **t}), "env": {"name": "PointMassGoal-v0", "kwargs": EASY, "num_workers": workers}}
+
+    straight = build_trainer(cfg(epochs=2))
+    straight.train()
+    first = build_trainer(cfg(), run_dir=tmp_path)
+    first.train()
+    resumed = build_trainer(cfg(epochs=2), run_dir=tmp_path)
+    resumed.load_checkpoint(tmp_path)
+    resumed.train()
+    # the evaluation env continues its stream: the same eval episodes as the uninterrupted run
+    assert torch.equal(env_rng_state(resumed.eval_env)["torch"], env_rng_state(straight.eval_env)["torch"])
+    # the training envs were reseeded from (seed, episodes): the episodes after the resume
+    # are not a replay of the run's first episodes (which is what reseeding with `seed` gave)
+    n = first.counters.episodes
+    assert torch.equal(_first_goals(resumed, slice(0, n)), _first_goals(straight, slice(0, n)))
+    assert not torch.isclose(_first_goals(resumed, slice(n, 2 * n)), _first_goals(resumed, slice(0, n))).all(-1).any()
+    for t in (straight, first, resumed):
+        t.collector.shutdown()
+
+
 def test_worker_policies_receive_new_weights_every_cycle():
     trainer = build_trainer(_cfg(epochs=1, cycles_per_epoch=3, updates_per_cycle=1, test_episodes=1))
     calls = []

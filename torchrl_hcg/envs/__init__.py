@@ -1,6 +1,14 @@
 """Goal-conditioned environments and their vectorised sparse rewards."""
 
-from torchrl_hcg.envs.goal_env import GOAL_KEYS, GOAL_TASKS, horizon, make_goal_env, task_family
+from torchrl_hcg.envs.goal_env import (
+    GOAL_KEYS,
+    GOAL_TASKS,
+    env_rng_state,
+    horizon,
+    make_goal_env,
+    set_env_rng_state,
+    task_family,
+)
 from torchrl_hcg.envs.point_mass import PointMassGoalEnv
 from torchrl_hcg.envs.rewards import (
     FetchReward,
@@ -20,8 +28,10 @@ __all__ = [
     "HandReward",
     "PointMassGoalEnv",
     "PointMassReward",
+    "env_rng_state",
     "horizon",
     "make_goal_env",
     "make_reward_fn",
+    "set_env_rng_state",
     "task_family",
 ]

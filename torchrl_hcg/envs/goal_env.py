@@ -33,7 +33,7 @@ from torchrl.envs.libs.gym import default_info_dict_reader
 
 from torchrl_hcg.envs.point_mass import PointMassGoalEnv
 
-__all__ = ["GOAL_TASKS", "GOAL_KEYS", "horizon", "make_goal_env", "task_family"]
+__all__ = ["GOAL_TASKS", "GOAL_KEYS", "env_rng_state", "horizon", "make_goal_env", "set_env_rng_state", "task_family"]
 
 logger = logging.getLogger(__name__)
 
@@ -268,3 +268,47 @@ def make_goal_env(
         env.set_seed(seed)
     logger.debug("made goal env %s (family %s, horizon %d)", env_id, family, T)
     return env
+
+
+def _rng_holder(env: EnvBase) -> tuple[str, Any]:
+    base = env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    if isinstance(getattr(base, "rng", None), torch.Generator):
+        return "torch", base.rng
+    inner = getattr(base, "_env", None)
+    if inner is not None and hasattr(getattr(inner, "unwrapped", None), "np_random"):
+        return "numpy", inner.unwrapped.np_random
+    raise TypeError(
+        f"{type(base).__name__} has no known random generator: expected a torch.Generator ``rng`` "
+        "(PointMassGoalEnv) or a gymnasium env with ``unwrapped.np_random`` (GymEnv)."
+    )
+
+
+def env_rng_state(env: EnvBase) -> dict[str, Any]:
+    """The state of the generator that draws ``env``'s goals and initial states (the
+    gymnasium env's ``np_random``, or :class:`PointMassGoalEnv`'s ``rng``), to store in a
+    checkpoint; :func:`set_env_rng_state` restores it, so the next resets are those the
+    env would have made. Raises ``TypeError`` for an env with neither generator.
+
+    Examples:
+        >>> env = make_goal_env("PointMassGoal-v0", seed=0)
+        >>> state = env_rng_state(env)
+        >>> g1 = env.reset()["desired_goal"]
+        >>> set_env_rng_state(env, state)
+        >>> bool((env.reset()["desired_goal"] == g1).all())
+        True
+    """
+    kind, gen = _rng_holder(env)
+    return {kind: gen.get_state() if kind == "torch" else gen.bit_generator.state}
+
+
+def set_env_rng_state(env: EnvBase, state: dict[str, Any]) -> None:
+    """Restores a state from :func:`env_rng_state` (of an env of the same kind)."""
+    kind, gen = _rng_holder(env)
+    if kind not in state:
+        raise ValueError(f"an env RNG state of kind {list(state)} cannot be restored into a {kind} generator.")
+    if kind == "torch":
+        gen.set_state(state[kind])
+    else:
+        gen.bit_generator.state = state[kind]

@@ -1,5 +1,5 @@
 from torchrl_hcg.trainers.builder import REPLAY_KINDS, build_trainer, register_replay_kind, validate_config
-from torchrl_hcg.trainers.ddpg import Counters, GoalDDPGTrainer, LoopConfig, split_episodes
+from torchrl_hcg.trainers.ddpg import Counters, GoalDDPGTrainer, LoopConfig, resume_seed, split_episodes
 
 __all__ = [
     "Counters",
@@ -8,6 +8,7 @@ __all__ = [
     "REPLAY_KINDS",
     "build_trainer",
     "register_replay_kind",
+    "resume_seed",
     "split_episodes",
     "validate_config",
 ]

@@ -276,6 +276,7 @@ def build_trainer(
         on_cycle=on_cycle,
         on_epoch=on_epoch,
         hooks=parts.get("hooks", []),
+        seed=seed,
     )
 
 

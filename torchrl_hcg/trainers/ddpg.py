@@ -19,6 +19,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
 from torchrl_hcg.data.her import HERSampler
+from torchrl_hcg.envs.goal_env import env_rng_state, set_env_rng_state
 from torchrl_hcg.modules.models import GoalNormalizer
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
 
@@ -73,6 +74,18 @@ def evaluate_episodes(env: EnvBase, policy: Callable, horizon: int, episodes: in
     return {"eval/success_rate": float(np.mean(successes)), "eval/return": float(np.mean(returns))}
 
 
+def resume_seed(seed: int, episodes: int) -> int:
+    """The seed of a run's training envs after resuming at ``episodes`` collected episodes:
+    a fixed function of both, so a resume is reproducible and does not restart the
+    envs' goal sequence from ``seed``.
+
+    Examples:
+        >>> resume_seed(0, 400) == resume_seed(0, 400), resume_seed(0, 400) != resume_seed(0, 800)
+        (True, True)
+    """
+    return int(np.random.SeedSequence([int(seed), int(episodes)]).generate_state(1)[0] % 2**31)
+
+
 def split_episodes(batch: TensorDictBase, horizon: int) -> TensorDictBase:
     """Reshapes a collector batch into whole episodes ``[n, T]`` and checks the alignment.
 
@@ -106,7 +119,13 @@ class GoalDDPGTrainer:
     batches sampled from the buffer and moves the target networks once (polyak). After
     each epoch it evaluates the deterministic policy on ``eval_env`` (success read at the
     last step), logs, and writes a checkpoint from which :meth:`load_checkpoint` resumes
-    with the same counters, buffer contents, sampler state and RNG states.
+    with the same counters, buffer contents, sampler state, RNG states and evaluation
+    env generator (so a resumed run evaluates on the episodes an uninterrupted one
+    would). The training envs' generators live in the collector (worker processes for
+    several workers) and are not saved: on resume they are reseeded from ``seed`` and
+    the number of episodes collected (:func:`resume_seed`), so a resumed run does not
+    replay the goals of its first episodes; its training episodes are therefore not
+    bit-identical to an uninterrupted run's.
 
     Args:
         collector: an iterable TorchRL collector yielding ``episodes_per_cycle·T`` steps.
@@ -124,6 +143,8 @@ class GoalDDPGTrainer:
         run_logger: a :class:`~torchrl_hcg.utils.RunLogger` (optional).
         run_dir: where checkpoints and the plot go.
         on_cycle, on_epoch: callbacks (progress bars live in recipes).
+        seed: the run's seed; with it, :meth:`load_checkpoint` reseeds the collector's
+            envs (see above). ``None`` leaves them as built.
         hooks: objects with optional ``after_extend(trainer, episodes)``,
             ``before_update(trainer)``, ``after_cycle(trainer)``, ``metrics() -> dict``,
             ``state_dict``/``load_state_dict`` (e.g. the HCG index and curriculum).
@@ -148,6 +169,7 @@ class GoalDDPGTrainer:
         on_cycle: Callable[[GoalDDPGTrainer], None] | None = None,
         on_epoch: Callable[[GoalDDPGTrainer, dict], None] | None = None,
         hooks: list | None = None,
+        seed: int | None = None,
     ) -> None:
         self.config = config or LoopConfig()
         self.config.validate()
@@ -166,6 +188,7 @@ class GoalDDPGTrainer:
         self.on_cycle = on_cycle
         self.on_epoch = on_epoch
         self.hooks = list(hooks or [])
+        self.seed = seed
         self.counters = Counters()
         self.target_updater = SoftUpdate(loss, eps=polyak)
         self.actor_optim = torch.optim.Adam(self._trainable(loss.actor_network_params), lr=actor_lr)
@@ -326,7 +349,14 @@ class GoalDDPGTrainer:
                 "python": random.getstate(),
             },
             "hooks": [hook.state_dict() if hasattr(hook, "state_dict") else None for hook in self.hooks],
+            "eval_env_rng": self._eval_rng_state(),
         }
+
+    def _eval_rng_state(self) -> dict | None:
+        try:
+            return env_rng_state(self.eval_env)
+        except TypeError:  # a custom env without a known generator: evaluation restarts on resume
+            return None
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
@@ -340,6 +370,8 @@ class GoalDDPGTrainer:
         for hook, hs in zip(self.hooks, state.get("hooks", [])):
             if hs is not None and hasattr(hook, "load_state_dict"):
                 hook.load_state_dict(hs)
+        if state.get("eval_env_rng") is not None:
+            set_env_rng_state(self.eval_env, state["eval_env_rng"])
 
     def save_checkpoint(self, path: str | Path) -> Path:
         """Writes the trainer state and the replay buffer under ``path`` atomically."""
@@ -367,4 +399,12 @@ class GoalDDPGTrainer:
             raise FileNotFoundError(f"No checkpoint at {path}: expected {path / 'trainer.pt'}.")
         self.replay_buffer.loads(path / "replay_buffer")
         self.load_state_dict(torch.load(path / "trainer.pt", weights_only=False))
+        if self.seed is not None and hasattr(self.collector, "set_seed"):
+            new_seed = resume_seed(self.seed, self.counters.episodes)
+            self.collector.set_seed(new_seed)
+            if hasattr(self.collector, "reset"):
+                self.collector.reset()  # the next episodes start from resets under the new seed
+            self._iter = None
+            logger.info("training envs reseeded with %d (seed %d, %d episodes so far)", new_seed, self.seed,
+                        self.counters.episodes)
         logger.info("resumed from %s at epoch %d, %d env steps", path, self.counters.epoch, self.counters.env_steps)
