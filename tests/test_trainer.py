@@ -67,6 +67,24 @@ def test_checkpoint_round_trip(tmp_path):
     assert resumed.counters.epoch == 2 and resumed.counters.env_steps == 2 * trainer.counters.env_steps
 
 
+@pytest.mark.parametrize("kind", ["her", "hcg", "cher"])
+def test_same_seed_same_run(kind):
+    small = {"epochs": 2, "cycles_per_epoch": 3, "updates_per_cycle": 4, "batch_size": 32, "test_episodes": 2}
+
+    def run(seed):
+        cfg = {**_cfg(**small), "seed": seed, "model": {"hidden": [16, 16]},
+               "replay": {"size": 5000, "kind": kind},
+               "hcg": {"rebuild_every": 2, "curriculum_every": 1, "num_clusters": 4}}
+        trainer = build_trainer(cfg)
+        history = trainer.train()
+        params = torch.cat([p.detach().flatten() for p in trainer.loss.parameters()])
+        return params, [r["eval/return"] for r in history]
+
+    (p0, h0), (p1, h1), (p2, _) = run(0), run(0), run(1)
+    assert torch.equal(p0, p1) and h0 == h1
+    assert not torch.equal(p0, p2)
+
+
 def _first_goals(trainer, rows):
     return trainer.replay_buffer.storage._storage["desired_goal"][rows, 0]
 
