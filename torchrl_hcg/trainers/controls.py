@@ -21,6 +21,7 @@ from torchrl_hcg.envs import make_goal_env
 from torchrl_hcg.envs.goal_env import horizon as task_horizon
 from torchrl_hcg.trainers.builder import EVAL_SEED_OFFSET
 from torchrl_hcg.trainers.ddpg import evaluate_episodes
+from torchrl_hcg.utils.plotting import run_folder
 
 logger = logging.getLogger(__name__)
 
@@ -70,7 +71,7 @@ def write_zero_action_runs(
     one more method in ``recipes/plot_results.py``'s figures and tables."""
     paths = []
     for s in seeds:
-        d = Path(root) / env_name / method / f"seed{s}"
+        d = run_folder(root, env_name, method, s)
         d.mkdir(parents=True, exist_ok=True)
         rows = zero_action_successes(env_name, s, epochs, test_episodes=test_episodes)
         (d / "metrics.jsonl").write_text("".join(

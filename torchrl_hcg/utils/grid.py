@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from torchrl_hcg.utils.plotting import read_metrics
+from torchrl_hcg.utils.plotting import read_metrics, run_folder
 
 logger = logging.getLogger(__name__)
 
@@ -112,7 +112,6 @@ def plan_grid(
     """
     if order not in ORDERS:
         raise ValueError(f"plan_grid order must be one of {ORDERS}, got {order!r}")
-    root = Path(root)
     variants: list[tuple[str, str, tuple[str, ...]]] = [(m, m, ()) for m in methods]
     for key, values in (vary or {}).items():
         for m in methods:
@@ -123,7 +122,7 @@ def plan_grid(
     else:
         cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
     return [
-        GridRun(t, label, int(s), root / t / label / f"seed{s}", kind, extra) for t, (label, kind, extra), s in cells
+        GridRun(t, label, int(s), run_folder(root, t, label, s), kind, extra) for t, (label, kind, extra), s in cells
     ]
 
 
@@ -237,7 +236,7 @@ def export_runs(runs: Sequence[GridRun], dest: str | os.PathLike) -> list[Path]:
     for run in runs:
         if not run.done:
             continue
-        out = Path(dest) / run.task / run.method / f"seed{run.seed}"
+        out = run_folder(dest, run.task, run.method, run.seed)
         out.mkdir(parents=True, exist_ok=True)
         for name in EXPORT_FILES:
             if (run.run_dir / name).exists():

@@ -63,6 +63,17 @@ def read_metrics(path: str | os.PathLike) -> list[dict]:
     return rows
 
 
+def run_folder(root: str | os.PathLike, task: str, method: str, seed: int) -> Path:
+    """``root/<task>/<method>/seed<k>``: where a run of a grid, an export or a control
+    lives, the layout :func:`load_runs` reads.
+
+    Examples:
+        >>> run_folder("g", "T", "her", 2).as_posix()
+        'g/T/her/seed2'
+    """
+    return Path(root) / task / method / f"seed{seed}"
+
+
 def load_runs(
     root: str | os.PathLike, seeds: Sequence[int] | None = None
 ) -> dict[tuple[str, str], list[list[dict]]]:
