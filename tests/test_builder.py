@@ -85,3 +85,21 @@ def test_ebp_on_a_task_without_energy_names_the_field():
         from torchrl_hcg.trainers import build_trainer
 
         build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "ebp", "size": 1000}})
+
+
+def test_cher_selection_options_reach_the_sampler():
+    from torchrl_hcg.trainers import build_trainer
+
+    cher = {"num_neighbours": 1, "symmetric": False, "self_similarity": False, "subset_size": 3}
+    trainer = build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "cher", "size": 1000},
+                             "model": {"hidden": [8]}, "cher": cher})
+    try:
+        sampler = trainer.replay_buffer.sampler
+        assert {key: getattr(sampler, key) for key in cher} == cher
+        default = build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "cher", "size": 1000},
+                                 "model": {"hidden": [8]}})
+        s = default.replay_buffer.sampler
+        default.collector.shutdown()
+        assert (s.num_neighbours, s.symmetric, s.self_similarity, s.subset_size) == (5, True, True, None)
+    finally:
+        trainer.collector.shutdown()

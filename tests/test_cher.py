@@ -184,3 +184,61 @@ def test_groups_of_cher_size_or_one_selection(grouped, candidates):
     if grouped:
         big = rb.sample(20_000)
         assert big.shape == (20_000,) and sampler.last_num_candidates == 313 * 128
+
+
+def test_directed_graph_of_the_cher_code():
+    # the CHER code: each goal's one nearest neighbour covers it, nothing covers itself
+    x = torch.tensor([[0.0], [1.0], [3.0], [100.0]])
+    sim = knn_similarity(x, num_neighbours=1, symmetric=False, self_similarity=False)
+    # nearest neighbours 0->1 (d 1), 1->0 (1), 2->1 (2), 3->2 (97): mean d = 25.25
+    s = lambda d: math.exp(-(d**2) / 25.25**2)  # noqa: E731
+    expected = torch.zeros(4, 4)
+    expected[1, 0], expected[0, 1], expected[1, 2], expected[2, 3] = s(1), s(1), s(2), s(97)
+    assert torch.allclose(sim, expected)
+    # F({1}) covers goals 0 and 2 (1 covers neither itself nor 3); F({1, 2}) adds 3
+    assert float(facility_location(sim, torch.zeros(4), torch.tensor([1]))) == pytest.approx(s(1) + s(2))
+    assert float(facility_location(sim, torch.zeros(4), torch.tensor([1, 2]))) == pytest.approx(s(1) + s(2) + s(97))
+    # the symmetrised graph with self edges is the default
+    assert torch.equal(knn_similarity(x, 1), torch.maximum(torch.maximum(sim, sim.T), torch.eye(4)))
+    # greedy on the directed graph: brute-force optimum on a small random case (monotone)
+    gen = torch.Generator().manual_seed(2)
+    for _ in range(10):
+        d = knn_similarity(torch.rand(6, 2, generator=gen), 1, symmetric=False, self_similarity=False)
+        value = float(facility_location(d, torch.zeros(6), greedy_select(d, torch.zeros(6), 2)))
+        assert (1 - 1 / math.e) * brute_force(d, torch.zeros(6), 2) - 1e-6 <= value
+
+
+def test_subset_size_sets_the_items_per_greedy_step():
+    gen = torch.Generator().manual_seed(1)
+    sim = knn_similarity(torch.rand(40, 3, generator=gen), 5)
+    bias = -100.0 * torch.randperm(40, generator=gen).float()
+    top = set(bias.topk(5).indices.tolist())
+
+    def pick(b, size, seed=5):
+        return greedy_select(sim, b, 5, stochastic=True, subset_size=size,
+                             generator=torch.Generator().manual_seed(seed))
+
+    # one item per step: the random order alone, whatever the objective
+    assert torch.equal(pick(bias, 1), pick(torch.zeros(40), 1))
+    assert set(pick(bias, 1).tolist()) != top
+    # a subset as large as the ground set: the plain greedy, which takes the 5 largest biases
+    assert set(pick(bias, 40).tolist()) == top
+    # three per step (the CHER code): each pick is the best of its three
+    assert bias[pick(bias, 3)].mean() > bias[pick(bias, 1)].mean()
+    with pytest.raises(ValueError, match="subset_size must be >= 1"):
+        pick(bias, 0)
+
+
+def test_cher_code_selection_options():
+    sampler = CHERSampler(num_neighbours=1, symmetric=False, self_similarity=False, subset_size=3)
+    assert "subset_size=3" in repr(sampler) and "symmetric=False" in repr(sampler)
+    rb = _buffer(sampler, batch_size=64, transform=HERRelabel(l2_reward(), sampler=sampler))
+    rb.extend(episodes(range(6)))
+    b = rb.sample()
+    assert b.shape == (64,) and b["index"][:, 0].unique().numel() > 1
+    sampler.learning_step = 100_000  # λ = e^10: proximity dominates even with 3 items per step
+    rb.sample()
+    stats = sampler.diagnostics()
+    assert stats["cher/proximity_selected"] < stats["cher/proximity_candidates"]
+    with pytest.raises(ValueError, match="subset_size"):
+        CHERSampler(subset_size=0)

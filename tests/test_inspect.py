@@ -10,7 +10,7 @@ import torch
 from omegaconf import OmegaConf
 
 from torchrl_hcg.trainers import build_trainer
-from torchrl_hcg.trainers.inspect import bound_by_motion, curriculum_sources, hcg_hook
+from torchrl_hcg.trainers.inspect import batch_composition, bound_by_motion, curriculum_sources, hcg_hook
 from torchrl_hcg.trainers.run import load_run
 
 CFG = {
@@ -107,3 +107,69 @@ def test_inspect_recipe_json(hcg_run):
     assert set(report["curriculum"]) >= {"all_points", "hindsight_points", "index"}
     missing = subprocess.run([sys.executable, str(script), str(hcg_run / "nope")], capture_output=True, text=True)
     assert missing.returncode != 0 and "no config.yaml" in missing.stderr
+
+
+@pytest.fixture(scope="module")
+def cher_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cher_run")
+    _train(d, "cher")
+    return d
+
+
+def test_batch_composition_of_cher_under_a_large_lambda(cher_run):
+    trainer = load_run(cher_run, rebuild_index=False)
+    try:
+        sampler = trainer.replay_buffer.sampler
+        assert sampler.learning_step == 2 * 3 * 4  # restored: one step per gradient step
+        out = {}
+        for step in (0, 200_000):  # λ = 1, then e^20: proximity dominates diversity
+            sampler.learning_step = step
+            torch.manual_seed(0)
+            out[step] = batch_composition(trainer, batches=4)
+            assert sampler.learning_step == step + 4  # the draws advance the sampler as training does
+        reference = batch_composition(trainer, batches=8, reference=True, generator=torch.Generator().manual_seed(0))
+        again = batch_composition(trainer, batches=8, reference=True, generator=torch.Generator().manual_seed(0))
+        assert sampler.learning_step == 200_004  # the reference draws leave the run's sampler alone
+    finally:
+        trainer.collector.shutdown()
+    assert reference == again  # seeded
+    # plain HER on the same buffer relabels 1 - 1/(1 + 4) = 0.8 of its draws
+    assert reference["transitions"] == 8 * 64 and abs(reference["relabelled"] - 0.8) < 0.1
+    early, late = out[0], out[200_000]
+    for stats in (early, late):
+        assert stats["transitions"] == 4 * 64
+        for key in ("relabelled", "reward_zero", "met_before", "moving"):
+            assert 0.0 <= stats[key] <= 1.0
+    # the 128 -> 64 selection keeps goals close to what was achieved once λ is large:
+    # fewer original goals, more goals met already, a smaller goal distance
+    assert late["goal_distance"] < early["goal_distance"]
+    assert late["met_before"] > early["met_before"] and late["relabelled"] >= early["relabelled"]
+
+
+def test_inspect_replay_recipe(cher_run, hcg_run):
+    script = Path(__file__).resolve().parents[1] / "recipes" / "inspect_replay.py"
+    out = subprocess.run([sys.executable, str(script), str(cher_run), str(hcg_run), "--batches", "2",
+                          "--learning-steps", "0", "50000", "--json"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]  # torchrl logs to stdout
+    # the CHER run at two learning steps, then its HER reference; the HCG run and its reference
+    assert [(r["sampler"], r.get("learning_step")) for r in rows] == [
+        ("run", 0), ("run", 50_000), ("her_reference", None), ("run", None), ("her_reference", None)]
+    assert rows[1]["lambda"] == pytest.approx(1.0001**50_000) and rows[3]["lambda"] is None
+    assert all(r["transitions"] == 2 * 64 for r in rows)
+
+
+def test_composition_counts_by_hand():
+    from torchrl_hcg.trainers.inspect import _composition
+
+    def reward(achieved, goal):  # Fetch's sparse reward, threshold 0.05
+        return -((achieved - goal).norm(dim=-1) > 0.05).float()
+
+    ag = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, 1.0]])
+    ag_next = torch.tensor([[0.0, 0.0], [0.3, 0.4], [1.0, 1.0]])  # only the second moves (by 0.5)
+    goal = torch.tensor([[0.01, 0.0], [0.3, 0.4], [2.0, 1.0]])
+    mask = torch.tensor([True, True, False])
+    out = _composition(ag, ag_next, goal, mask, reward, tol=1e-3)
+    # met after the step: 1st (0.01) and 2nd (0); met before: 1st only; |g - ag| = 0.01 + 0.5 + 1
+    assert out == pytest.approx({"relabelled": 2, "reward_zero": 2, "met_before": 1, "moving": 1,
+                                 "goal_distance": 1.51})

@@ -73,6 +73,9 @@ cher:
   num_neighbours: 5       # k of the goals' nearest-neighbour graph
   lambda_growth: 1.0e-4   # lambda = (1 + growth)^learning_step
   stochastic: true        # lazier-than-lazy greedy
+  subset_size: null       # items per stochastic greedy step; null: ceil(N/k ln(1/0.1)) = 5 (CHER code: 3)
+  symmetric: true         # symmetrised kNN graph (CHER code: false, directed)
+  self_similarity: true   # each goal covers itself (CHER code: false)
   grouped: true           # B/64 independent 128 -> 64 selections (CHER's size); false: one 2B -> B selection
 
 trainer:

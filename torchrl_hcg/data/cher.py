@@ -20,13 +20,19 @@ from torchrl_hcg.data.her import HERSampler, _episode_shape, read_storage
 logger = logging.getLogger(__name__)
 
 
-def knn_similarity(goals: torch.Tensor, num_neighbours: int = 5) -> torch.Tensor:
+def knn_similarity(
+    goals: torch.Tensor, num_neighbours: int = 5, *, symmetric: bool = True, self_similarity: bool = True
+) -> torch.Tensor:
     r"""Dense ``[..., N, N]`` similarity of a k-nearest-neighbour graph of ``goals [..., N, G]``.
 
-    ``sim[i, j] = exp(−d_ij² / mean(d)²)`` when ``j`` is one of the ``num_neighbours``
-    nearest neighbours of ``i`` or ``i`` one of ``j``'s (the graph is symmetrised), 0
-    otherwise; ``mean(d)`` is the mean length of the kNN edges (per leading index: every
-    set of ``N`` goals gets its own graph) and ``sim[i, i] = 1``. When every edge has
+    ``sim[i, j]`` is how well ``i`` covers ``j`` in the facility location of
+    :func:`greedy_select`. With ``symmetric`` (the default), ``sim[i, j] = exp(−d_ij² /
+    mean(d)²)`` when ``j`` is one of the ``num_neighbours`` nearest neighbours of ``i`` or
+    ``i`` one of ``j``'s, 0 otherwise. With ``symmetric=False`` (the CHER code's directed
+    graph), ``i`` covers ``j`` only when ``i`` is one of ``j``'s nearest neighbours.
+    ``mean(d)`` is the mean length of the kNN edges (per leading index: every set of ``N``
+    goals gets its own graph). ``self_similarity`` sets ``sim[i, i] = 1`` (an item covers
+    itself; the CHER code's graph has no such edge: ``False``). When every edge has
     length 0 (identical goals) the edges get similarity 1.
 
     Examples:
@@ -36,6 +42,10 @@ def knn_similarity(goals: torch.Tensor, num_neighbours: int = 5) -> torch.Tensor
         tensor([[1, 1, 0],
                 [1, 1, 1],
                 [0, 1, 1]], dtype=torch.int32)
+        >>> (knn_similarity(torch.tensor([[0.0], [1.0], [10.0]]), 1, symmetric=False, self_similarity=False) > 0).int()
+        tensor([[0, 1, 0],
+                [1, 0, 1],
+                [0, 0, 0]], dtype=torch.int32)
         >>> knn_similarity(torch.rand(4, 16, 3)).shape  # 4 independent sets of 16 goals
         torch.Size([4, 16, 16])
     """
@@ -48,13 +58,15 @@ def knn_similarity(goals: torch.Tensor, num_neighbours: int = 5) -> torch.Tensor
     eye = torch.eye(n, dtype=torch.float32, device=goals.device).expand(*goals.shape[:-2], n, n)
     k = min(num_neighbours, n - 1)
     if k == 0:
-        return eye.clone()
+        return eye.clone() if self_similarity else torch.zeros_like(eye)
     dist = torch.cdist(x, x)
     dist.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
     d, idx = dist.topk(k, dim=-1, largest=False)
     scale = d.mean(dim=(-2, -1), keepdim=True).pow(2).clamp_min(1e-12)
+    # knn[i, j] > 0: j is one of i's nearest neighbours, so j covers i
     knn = torch.zeros_like(eye).scatter_(-1, idx, torch.exp(-d.pow(2) / scale))
-    return torch.maximum(torch.maximum(knn, knn.transpose(-2, -1)), eye)
+    sim = torch.maximum(knn, knn.transpose(-2, -1)) if symmetric else knn.transpose(-2, -1).contiguous()
+    return torch.maximum(sim, eye) if self_similarity else sim
 
 
 def facility_location(sim: torch.Tensor, gain_bias: torch.Tensor, subset: torch.Tensor) -> torch.Tensor:
@@ -72,6 +84,7 @@ def greedy_select(
     *,
     stochastic: bool = False,
     epsilon: float = 0.1,
+    subset_size: int | None = None,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     r"""Greedy maximisation of ``F(S) = Σ_j max_{i∈S} sim[i, j] + Σ_{i∈S} gain_bias[i]``, ``|S| = k``.
@@ -87,8 +100,9 @@ def greedy_select(
     ``stochastic=True`` is the lazier-than-lazy (stochastic) greedy of Mirzasoleiman et
     al. (2015): each step evaluates only a random subset of
     ``ceil(N / k · ln(1/epsilon))`` not-yet-selected items, drawn with ``generator``
-    (``1 − 1/e − epsilon`` in expectation for monotone ``F``); a subset at least as large
-    as what is left is the plain greedy step.
+    (``1 − 1/e − epsilon`` in expectation for monotone ``F``), or ``subset_size`` items
+    when given (the CHER code evaluates 3 per step); a subset at least as large as what
+    is left is the plain greedy step.
 
     Args:
         sim: ``[..., N, N]`` non-negative similarities, ``sim[i, j]``: how well ``i`` covers ``j``.
@@ -98,6 +112,7 @@ def greedy_select(
     Keyword Args:
         stochastic: lazier-than-lazy greedy instead of plain greedy.
         epsilon: its accuracy parameter in ``(0, 1)``.
+        subset_size: items evaluated per stochastic step, instead of the one ``epsilon`` sets.
         generator: random generator of the stochastic subsets.
 
     Returns:
@@ -125,6 +140,8 @@ def greedy_select(
         raise ValueError("sim must be non-negative (facility location needs sim >= 0).")
     if stochastic and not 0.0 < epsilon < 1.0:
         raise ValueError(f"epsilon must be in (0, 1), got {epsilon}.")
+    if subset_size is not None and subset_size < 1:
+        raise ValueError(f"subset_size must be >= 1 (items evaluated per greedy step), got {subset_size}.")
     lead = sim.shape[:-2]
     sim = sim.to(torch.float32).reshape(-1, n, n)
     bias = gain_bias.to(device=sim.device, dtype=torch.float32).reshape(-1, n)
@@ -132,7 +149,10 @@ def greedy_select(
     rows = torch.arange(b, device=sim.device)
     cover = torch.zeros(b, n, dtype=torch.float32, device=sim.device)
     available = torch.ones(b, n, dtype=torch.bool, device=sim.device)
-    subset_size = math.ceil(n / k * math.log(1.0 / epsilon)) if stochastic else n
+    if not stochastic:
+        subset_size = n
+    elif subset_size is None:
+        subset_size = math.ceil(n / k * math.log(1.0 / epsilon))
     chosen = torch.empty(b, k, dtype=torch.long, device=sim.device)
     # random subset keys of every step, drawn at once (only used while subset_size < items left)
     all_keys = torch.rand(k, b, n, generator=generator).to(sim.device) if subset_size < n else None
@@ -188,6 +208,8 @@ class CHERSampler(HERSampler):
 
     By default the greedy is CHER's lazier-than-lazy (stochastic) greedy, drawn with the
     buffer's generator; ``stochastic=False`` runs the plain greedy.
+    ``num_neighbours=1, symmetric=False, self_similarity=False, subset_size=3`` is the
+    selection of the CHER code (``docs/method.md`` §7 lists the differences).
 
     Args:
         replay_k: HER ratio (relabel probability ``1 − 1/(1 + replay_k)``).
@@ -197,6 +219,11 @@ class CHERSampler(HERSampler):
         num_neighbours: k of the kNN graph.
         lambda_growth: ``λ = (1 + lambda_growth)^learning_step`` (CHER: 1e-4).
         stochastic, epsilon: lazier-than-lazy greedy and its accuracy.
+        subset_size: items evaluated per stochastic greedy step (``None``: set by
+            ``epsilon``, 5 for 128 -> 64; the CHER code: 3).
+        symmetric, self_similarity: the kNN graph of :func:`knn_similarity` (defaults:
+            symmetrised, items cover themselves; the CHER code: ``num_neighbours=1``,
+            directed, no self edge).
         grouped: independent selections of ``num_candidates -> num_selected`` (default)
             instead of one selection over the whole batch's candidates.
         achieved_goal_key: post-step achieved goals, source of the HER goals.
@@ -229,6 +256,9 @@ class CHERSampler(HERSampler):
         lambda_growth: float = 1e-4,
         stochastic: bool = True,
         epsilon: float = 0.1,
+        subset_size: int | None = None,
+        symmetric: bool = True,
+        self_similarity: bool = True,
         grouped: bool = True,
         achieved_goal_key: NestedKey = ("next", "achieved_goal"),
         proximity_achieved_goal_key: NestedKey = "achieved_goal",
@@ -248,12 +278,17 @@ class CHERSampler(HERSampler):
             raise ValueError(f"lambda_growth must be >= 0, got {lambda_growth}.")
         if stochastic and not 0.0 < epsilon < 1.0:
             raise ValueError(f"epsilon must be in (0, 1), got {epsilon}.")
+        if subset_size is not None and subset_size < 1:
+            raise ValueError(f"subset_size must be >= 1 or None, got {subset_size}.")
         self.num_candidates = int(num_candidates)
         self.num_selected = int(num_selected)
         self.num_neighbours = int(num_neighbours)
         self.lambda_growth = float(lambda_growth)
         self.stochastic = bool(stochastic)
         self.epsilon = float(epsilon)
+        self.subset_size = None if subset_size is None else int(subset_size)
+        self.symmetric = bool(symmetric)
+        self.self_similarity = bool(self_similarity)
         self.grouped = bool(grouped)
         self.proximity_achieved_goal_key = proximity_achieved_goal_key
         self.desired_goal_key = desired_goal_key
@@ -298,10 +333,13 @@ class CHERSampler(HERSampler):
         achieved = read_storage(storage, self.proximity_achieved_goal_key, (ep, t))
         proximity = (goals.float() - achieved.float()).norm(dim=-1)
         lam = self.current_lambda
-        sim = knn_similarity(goals.reshape(groups, per_group, -1), self.num_neighbours)
+        sim = knn_similarity(
+            goals.reshape(groups, per_group, -1), self.num_neighbours,
+            symmetric=self.symmetric, self_similarity=self.self_similarity,
+        )
         picked = greedy_select(
             sim, -lam * proximity.reshape(groups, per_group), k, stochastic=self.stochastic,
-            epsilon=self.epsilon, generator=self._generator(),
+            epsilon=self.epsilon, subset_size=self.subset_size, generator=self._generator(),
         )
         offsets = torch.arange(groups, device=picked.device).unsqueeze(-1) * per_group
         # greedy order inside each group: the last group's latest picks are dropped first
@@ -341,5 +379,6 @@ class CHERSampler(HERSampler):
         return (
             f"{type(self).__name__}(replay_k={self.replay_k}, num_candidates={self.num_candidates}, "
             f"num_selected={self.num_selected}, num_neighbours={self.num_neighbours}, "
-            f"learning_step={self.learning_step}, stochastic={self.stochastic}, grouped={self.grouped})"
+            f"learning_step={self.learning_step}, stochastic={self.stochastic}, subset_size={self.subset_size}, "
+            f"symmetric={self.symmetric}, self_similarity={self.self_similarity}, grouped={self.grouped})"
         )

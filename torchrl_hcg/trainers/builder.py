@@ -406,6 +406,9 @@ def _cher(cfg: Any, ctx: dict) -> dict:
         num_neighbours=int(_get(cfg, "cher.num_neighbours", 5)),
         lambda_growth=float(_get(cfg, "cher.lambda_growth", 1e-4)),
         stochastic=bool(_get(cfg, "cher.stochastic", True)),
+        subset_size=_get(cfg, "cher.subset_size", None),
+        symmetric=bool(_get(cfg, "cher.symmetric", True)),
+        self_similarity=bool(_get(cfg, "cher.self_similarity", True)),
         grouped=bool(_get(cfg, "cher.grouped", True)),
     )
     return _her_parts(cfg, ctx, sampler)

@@ -1,5 +1,6 @@
-"""What HCG's bound and curriculum act on in a trained run (a run restored with
-:func:`~torchrl_hcg.trainers.run.load_run`): diagnostics for ``recipes/inspect_hcg.py``."""
+"""What a trained run's replay batches hold, and what HCG's bound and curriculum act on
+in them (a run restored with :func:`~torchrl_hcg.trainers.run.load_run`): diagnostics for
+``recipes/inspect_replay.py`` (any replay kind) and ``recipes/inspect_hcg.py``."""
 from __future__ import annotations
 
 import math
@@ -9,7 +10,7 @@ import torch
 
 from torchrl_hcg.data.curriculum import ClusterSkewedGMM
 
-__all__ = ["bound_by_motion", "curriculum_sources", "hcg_hook"]
+__all__ = ["batch_composition", "bound_by_motion", "curriculum_sources", "hcg_hook"]
 
 
 def hcg_hook(trainer: Any) -> Any:
@@ -58,6 +59,83 @@ def bound_by_motion(trainer: Any, batches: int = 20, *, tol: float = 1e-3) -> di
         "replaced_static": (replaced_n - replaced_moving) / (n - moving_n) if n > moving_n else math.nan,
         "replaced_change": change / replaced_n if replaced_n else math.nan,
     }
+
+
+def _relabel_reward_fn(trainer: Any) -> Any:
+    transform = getattr(trainer.replay_buffer, "_transform", None)
+    for t in list(transform) if transform is not None else []:
+        if callable(getattr(t, "reward_fn", None)):
+            return t.reward_fn
+    raise ValueError("the replay buffer has no relabelling transform with a reward_fn: pass reward_fn=")
+
+
+def _composition(ag, ag_next, goal, mask, reward_fn, tol: float) -> dict[str, float]:
+    """Sums (not means) of the composition statistics of one batch."""
+    return {
+        "relabelled": float(mask.sum()) if mask is not None else math.nan,
+        "reward_zero": float((reward_fn(ag_next, goal) == 0).sum()),
+        "met_before": float((reward_fn(ag, goal) == 0).sum()),
+        "moving": float(((ag_next - ag).norm(dim=-1) > tol).sum()),
+        "goal_distance": float((goal - ag).norm(dim=-1).sum()),
+    }
+
+
+@torch.no_grad()
+def batch_composition(
+    trainer: Any,
+    batches: int = 20,
+    *,
+    tol: float = 1e-3,
+    reward_fn: Any = None,
+    reference: bool = False,
+    generator: torch.Generator | None = None,
+) -> dict[str, float]:
+    """What the training batches of any replay kind hold, over ``batches`` replay batches
+    drawn as in training (relabelled, rewards recomputed), averaged over transitions.
+
+    Returns ``relabelled`` (share trained on a hindsight goal: ``her_mask``), ``reward_zero``
+    (share whose reward, recomputed with the env's reward function on the post-step
+    achieved goal, is 0: the goal is met after the step), ``met_before`` (share whose goal
+    the *pre-step* achieved goal already meets: nothing left to do), ``moving`` (the
+    achieved goal moves by more than ``tol`` in the step: in the Fetch object tasks, the
+    object is moved), ``goal_distance`` (mean ``|g − ag_t|``) and ``transitions``.
+
+    With ``reference=True`` the batches are drawn instead by a plain
+    :class:`~torchrl_hcg.data.HERSampler` (``future``, the run's ``replay_k``, ``generator``)
+    from the same storage: what vanilla HER would train on from this run's buffer, the
+    baseline the run's own sampler is compared with.
+
+    The run's own draws advance its sampler as training would (a CHER sampler's
+    ``learning_step``, HCG's histogram): call it on a restored run, not on one that is still
+    to be trained. ``reward_fn`` (``(achieved, desired) -> reward``) defaults to the one
+    the buffer's relabelling transform uses.
+    """
+    from torchrl_hcg.data.her import HERSampler, read_storage
+
+    if reward_fn is None:
+        reward_fn = _relabel_reward_fn(trainer)
+    rb = trainer.replay_buffer
+    her = None
+    if reference:
+        her = HERSampler("future", getattr(rb.sampler, "replay_k", 4.0), generator=generator)
+    n = 0
+    sums = dict.fromkeys(("relabelled", "reward_zero", "met_before", "moving", "goal_distance"), 0.0)
+    for _ in range(batches):
+        if her is None:
+            td = rb.sample()
+            ag, ag_next = td.get("achieved_goal"), td.get(("next", "achieved_goal"))
+            goal, mask = td.get("desired_goal"), td.get("her_mask", None)
+        else:
+            (ep, t), info = her.sample(rb.storage, rb.batch_size)
+            ag = read_storage(rb.storage, "achieved_goal", (ep, t))
+            ag_next = read_storage(rb.storage, ("next", "achieved_goal"), (ep, t))
+            mask = info[her.mask_key]
+            desired = read_storage(rb.storage, "desired_goal", (ep, t))
+            goal = torch.where(mask.unsqueeze(-1), info[her.goal_key].to(desired.dtype), desired)
+        for key, value in _composition(ag, ag_next, goal, mask, reward_fn, tol).items():
+            sums[key] += value
+        n += ag.shape[0]
+    return {**{key: value / n for key, value in sums.items()}, "transitions": float(n)}
 
 
 def _entropy(p: torch.Tensor) -> float:
