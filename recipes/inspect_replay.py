@@ -3,6 +3,7 @@
 
     python recipes/inspect_replay.py runs/results_w2/FetchSlide-v4/{her,cher}/seed0
     python recipes/inspect_replay.py runs/results_w2/FetchSlide-v4/cher/seed0 --learning-steps 0 20000 60000
+    python recipes/inspect_replay.py RUN --set cher.num_neighbours=1 cher.symmetric=false   # another sampler config
 
 Each run is restored from its last checkpoint (``load_run``: one collector worker, nothing
 written to the run folder) and reports, over replay batches drawn as in training: the share
@@ -13,7 +14,9 @@ pre-step achieved goal. A second line gives the same numbers for batches drawn b
 
 ``--learning-steps`` sets the sampler's ``learning_step`` before each measurement (CHER's
 ``λ = (1 + lambda_growth)^learning_step``), so the same buffer is read under the λ of any
-point of training; other samplers ignore it.
+point of training; other samplers ignore it. ``--set KEY=VALUE ...`` rebuilds the run with
+config overrides on top of its saved config (e.g. another CHER selection) before the
+checkpoint is restored.
 """
 from __future__ import annotations
 
@@ -38,13 +41,15 @@ def main(argv=None) -> int:
     ap.add_argument("--batches", type=int, default=20, help="replay batches per measurement")
     ap.add_argument("--learning-steps", type=int, nargs="*", default=None,
                     help="sampler learning_step values to measure at (CHER's lambda); default: as restored")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="config overrides applied on top of each run's saved config")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object per measurement")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     for run in args.runs:
         try:
-            trainer = load_run(run, rebuild_index=False)
+            trainer = load_run(run, ["env.num_workers=1", *args.set], rebuild_index=False)
         except FileNotFoundError as err:
             raise SystemExit(str(err)) from None
         sampler = trainer.replay_buffer.sampler
@@ -61,8 +66,8 @@ def main(argv=None) -> int:
                 lam = getattr(sampler, "current_lambda", None)
                 stats = batch_composition(trainer, args.batches)
                 if args.json:
-                    print(json.dumps({"run": str(run), "sampler": "run", "learning_step": step, "lambda": lam,
-                                      **stats}))
+                    print(json.dumps({"run": str(run), "sampler": "run", "repr": repr(sampler),
+                                      "learning_step": step, "lambda": lam, **stats}))
                     continue
                 where = f"  learning_step {step:,} (lambda {lam:.3g}): " if step is not None else "  this sampler: "
                 print(where + _line(stats))

@@ -157,6 +157,14 @@ def test_inspect_replay_recipe(cher_run, hcg_run):
         ("run", 0), ("run", 50_000), ("her_reference", None), ("run", None), ("her_reference", None)]
     assert rows[1]["lambda"] == pytest.approx(1.0001**50_000) and rows[3]["lambda"] is None
     assert all(r["transitions"] == 2 * 64 for r in rows)
+    # --set rebuilds the run with another sampler config before restoring its checkpoint
+    code = subprocess.run([sys.executable, str(script), str(cher_run), "--batches", "1", "--json", "--set",
+                           "cher.num_neighbours=1", "cher.symmetric=false", "cher.subset_size=3"],
+                          capture_output=True, text=True)
+    assert code.returncode == 0, code.stderr[-2000:]
+    first = json.loads(next(line for line in code.stdout.splitlines() if line.startswith("{")))
+    assert "num_neighbours=1" in first["repr"] and "subset_size=3" in first["repr"]
+    assert "symmetric=False" in first["repr"] and first["learning_step"] == 2 * 3 * 4
 
 
 def test_composition_counts_by_hand():
