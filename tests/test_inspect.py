@@ -26,13 +26,12 @@ def _train(run_dir, kind):
     trainer = build_trainer(cfg, run_dir=run_dir)
     trainer.train()
     trainer.collector.shutdown()
+    return run_dir
 
 
 @pytest.fixture(scope="module")
 def hcg_run(tmp_path_factory):
-    d = tmp_path_factory.mktemp("hcg_run")
-    _train(d, "hcg")
-    return d
+    return _train(tmp_path_factory.mktemp("hcg_run"), "hcg")
 
 
 def test_bound_terms_are_what_the_loss_uses(hcg_run):
@@ -111,9 +110,7 @@ def test_inspect_recipe_json(hcg_run):
 
 @pytest.fixture(scope="module")
 def cher_run(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cher_run")
-    _train(d, "cher")
-    return d
+    return _train(tmp_path_factory.mktemp("cher_run"), "cher")
 
 
 def test_batch_composition_of_cher_under_a_large_lambda(cher_run):

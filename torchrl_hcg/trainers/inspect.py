@@ -62,7 +62,7 @@ def bound_by_motion(trainer: Any, batches: int = 20, *, tol: float = 1e-3) -> di
 
 
 def _relabel_reward_fn(trainer: Any) -> Any:
-    transform = getattr(trainer.replay_buffer, "_transform", None)
+    transform = trainer.replay_buffer.transform
     for t in list(transform) if transform is not None else []:
         if callable(getattr(t, "reward_fn", None)):
             return t.reward_fn
@@ -110,7 +110,7 @@ def batch_composition(
     to be trained. ``reward_fn`` (``(achieved, desired) -> reward``) defaults to the one
     the buffer's relabelling transform uses.
     """
-    from torchrl_hcg.data.her import HERSampler, read_storage
+    from torchrl_hcg.data.her import HERSampler
 
     if reward_fn is None:
         reward_fn = _relabel_reward_fn(trainer)
@@ -123,15 +123,13 @@ def batch_composition(
     for _ in range(batches):
         if her is None:
             td = rb.sample()
-            ag, ag_next = td.get("achieved_goal"), td.get(("next", "achieved_goal"))
-            goal, mask = td.get("desired_goal"), td.get("her_mask", None)
         else:
-            (ep, t), info = her.sample(rb.storage, rb.batch_size)
-            ag = read_storage(rb.storage, "achieved_goal", (ep, t))
-            ag_next = read_storage(rb.storage, ("next", "achieved_goal"), (ep, t))
-            mask = info[her.mask_key]
-            desired = read_storage(rb.storage, "desired_goal", (ep, t))
-            goal = torch.where(mask.unsqueeze(-1), info[her.goal_key].to(desired.dtype), desired)
+            # the reference draw goes through the buffer's own relabelling transform,
+            # which reads the hindsight goals and mask from the batch
+            index, info = her.sample(rb.storage, rb.batch_size)
+            td = rb.transform(rb.storage.get(index).update(info))
+        ag, ag_next = td.get("achieved_goal"), td.get(("next", "achieved_goal"))
+        goal, mask = td.get("desired_goal"), td.get("her_mask", None)
         for key, value in _composition(ag, ag_next, goal, mask, reward_fn, tol).items():
             sums[key] += value
         n += ag.shape[0]
