@@ -86,6 +86,8 @@ def parse_bench_args(doc: str, add_args=None):
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=str, default=None)
+    ap.add_argument("--neighbour-dtype", default="auto", choices=["auto", "bfloat16", "float32"],
+                    help="hcg.neighbour_dtype of the HCG training steps timed; (4) times both")
     if add_args is not None:
         add_args(ap)
     args = ap.parse_args()
@@ -102,10 +104,12 @@ def main() -> None:
     print(f"buffer: {size} transitions ({n_eps} synthetic FetchPush-sized episodes), batch 256")
 
     her = _trainer("her", size, 0, {})
-    hcg = _trainer("hcg", size, 0, {})
+    hcg = _trainer("hcg", size, 0, {"neighbour_dtype": args.neighbour_dtype})
     _fill(her, n_eps)
     _fill(hcg, n_eps)
     hook = hcg.hooks[0]
+    step_dtype = hcg.loss.neighbour_dtype
+    print(f"HCG neighbours' forward passes in {step_dtype} (hcg.neighbour_dtype={args.neighbour_dtype})")
 
     # (3) rebuild time
     builds = []
@@ -163,7 +167,7 @@ def main() -> None:
         q_nb = torch.zeros(nb["mask"].shape)
         q_nb[nb["mask"]] = lookup[nb["index"][nb["mask"]]]
         values[str(dtype)] = (q_pi, lipschitz_bound(q_nb, nb["distance"], nb["mask"], loss.lipschitz))
-    loss.neighbour_dtype = torch.float32
+    loss.neighbour_dtype = step_dtype
     has = nb["mask"].any(-1)
     bound_err = (
         (values["torch.float32"][1][has] - values["torch.bfloat16"][1][has]).abs().max().item()

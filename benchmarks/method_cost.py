@@ -31,9 +31,9 @@ from torchrl_hcg.trainers import build_trainer  # noqa: E402
 KINDS = ("her", "ebp", "cher", "hcg", "cher_global")
 
 
-def _make(kind: str, size: int):
+def _make(kind: str, size: int, neighbour_dtype: str = "auto"):
     cfg = {"seed": 0, "env": {"name": "FetchPush-v4"}, "replay": {"kind": kind.split("_")[0], "size": size},
-           "trainer": {"updates_per_cycle": 40, "batch_size": 256}}
+           "trainer": {"updates_per_cycle": 40, "batch_size": 256}, "hcg": {"neighbour_dtype": neighbour_dtype}}
     if kind == "cher_global":
         cfg["cher"] = {"grouped": False}
     return build_trainer(cfg)
@@ -62,7 +62,7 @@ def main() -> None:
     trainers = {}
     for kind in kinds:
         t0 = time.perf_counter()
-        trainers[kind] = _make(kind, size)
+        trainers[kind] = _make(kind, size, args.neighbour_dtype)
         _fill(trainers[kind], size // 50)
         for hook in trainers[kind].hooks:  # HCG: build the index and fit the curriculum once
             if hasattr(hook, "index"):

@@ -103,3 +103,25 @@ def test_cher_selection_options_reach_the_sampler():
         assert (s.num_neighbours, s.symmetric, s.self_similarity, s.subset_size) == (5, True, True, None)
     finally:
         trainer.collector.shutdown()
+
+
+@pytest.mark.parametrize("native, expected", [(False, "float32"), (True, "bfloat16")])
+def test_auto_neighbour_dtype_reaches_the_loss(monkeypatch, native, expected):
+    import torch
+
+    import torchrl_hcg.objectives.hcg as hcg_loss
+    from torchrl_hcg.trainers import build_trainer
+
+    monkeypatch.setattr(hcg_loss, "native_bf16", lambda: native)
+    cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "hcg", "size": 1000}, "model": {"hidden": [8]}}
+    trainer = build_trainer(cfg)  # hcg.neighbour_dtype unset: "auto"
+    try:
+        assert trainer.loss.neighbour_dtype is getattr(torch, expected)
+    finally:
+        trainer.collector.shutdown()
+    cfg["hcg"] = {"neighbour_dtype": "float32"}
+    trainer = build_trainer(cfg)
+    try:
+        assert trainer.loss.neighbour_dtype is torch.float32
+    finally:
+        trainer.collector.shutdown()

@@ -7,7 +7,7 @@ from torch import nn
 
 from torchrl_hcg.data import NeighbourIndex, ReplayNeighbourIndex
 from torchrl_hcg.modules import GoalNormalizer
-from torchrl_hcg.objectives import HCGDDPGLoss
+from torchrl_hcg.objectives import HCGDDPGLoss, native_bf16, resolve_neighbour_dtype
 
 GAMMA = 0.9
 
@@ -149,3 +149,29 @@ def test_bad_hyperparameters():
         _loss(eps2=1.0, lipschitz=-1.0)
     with pytest.raises(ValueError, match="eps2"):
         _loss(eps2=-1.0, lipschitz=1.0)
+
+
+@pytest.mark.parametrize(
+    "avx512_bf16, amx, expected",
+    [(False, False, torch.float32), (True, False, torch.bfloat16), (False, True, torch.bfloat16)],
+)
+def test_auto_neighbour_dtype_follows_the_cpu(monkeypatch, avx512_bf16, amx, expected):
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx, raising=False)
+    assert native_bf16() is (expected is torch.bfloat16)
+    assert resolve_neighbour_dtype("auto") is expected
+    # explicit choices are taken as they are, whatever the CPU
+    assert resolve_neighbour_dtype("bfloat16") is torch.bfloat16
+    assert resolve_neighbour_dtype("float32") is torch.float32
+
+
+def test_auto_neighbour_dtype_without_the_cpu_checks(monkeypatch):
+    # a torch without the private checks: fp32, never an AttributeError
+    monkeypatch.delattr(torch.cpu, "_is_avx512_bf16_supported", raising=False)
+    monkeypatch.delattr(torch.cpu, "_is_amx_tile_supported", raising=False)
+    assert resolve_neighbour_dtype("auto") is torch.float32
+
+
+def test_unknown_neighbour_dtype_names_the_value():
+    with pytest.raises(ValueError, match=r"neighbour_dtype='fp16' is unknown; expected one of \['auto'"):
+        resolve_neighbour_dtype("fp16")

@@ -56,7 +56,7 @@ hcg:
   hindsight_fraction: 0.5 # share of indexed points under build-time hindsight goals
   p_ve_points: all        # all: p_ve counts every valid indexed point (paper) | hindsight: hindsight-goal points only
   num_candidates: 8       # SIR candidates per relabelled transition
-  neighbour_dtype: bfloat16  # bfloat16 | float32 for the neighbours' forward passes
+  neighbour_dtype: auto   # auto: bfloat16 on a CPU with native bf16 (AMX, AVX-512-BF16), else float32
   candidate_factor: 4     # FAISS candidates per neighbour, reranked by Eq. 3
   flat_max_size: 4096     # flat FAISS index up to this many points, IVF above
   ivf_nprobe: 2

@@ -1,5 +1,6 @@
 from torchrl_hcg.objectives.bounds import augmented_distance, hcg_next_value, likelihood, lipschitz_bound
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
-from torchrl_hcg.objectives.hcg import HCGDDPGLoss
+from torchrl_hcg.objectives.hcg import HCGDDPGLoss, native_bf16, resolve_neighbour_dtype
 
-__all__ = ["GoalDDPGLoss", "HCGDDPGLoss", "augmented_distance", "hcg_next_value", "likelihood", "lipschitz_bound"]
+__all__ = ["GoalDDPGLoss", "HCGDDPGLoss", "augmented_distance", "hcg_next_value", "likelihood", "lipschitz_bound",
+           "native_bf16", "resolve_neighbour_dtype"]

@@ -14,6 +14,43 @@ from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
 if TYPE_CHECKING:  # the data package imports objectives.bounds
     from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
 
+__all__ = ["HCGDDPGLoss", "native_bf16", "resolve_neighbour_dtype"]
+
+NEIGHBOUR_DTYPES = ("auto", "bfloat16", "float32")
+
+
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 matrix products natively (AVX-512-BF16 or AMX).
+
+    Without either, PyTorch emulates bf16 on the CPU, and autocast is slower than fp32
+    (``benchmarks/hcg_overhead.py`` measured 12x on an AVX2 AMD EPYC, 0.53x on an AMX Xeon).
+
+    Examples:
+        >>> isinstance(native_bf16(), bool)
+        True
+    """
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+
+
+def resolve_neighbour_dtype(name: str) -> torch.dtype:
+    """The dtype of the neighbours' forward passes for a config value.
+
+    ``"auto"`` is bf16 where :func:`native_bf16` holds and fp32 elsewhere;
+    ``"bfloat16"`` and ``"float32"`` are taken as they are.
+
+    Examples:
+        >>> resolve_neighbour_dtype("float32")
+        torch.float32
+        >>> resolve_neighbour_dtype("auto") in (torch.float32, torch.bfloat16)
+        True
+    """
+    if name not in NEIGHBOUR_DTYPES:
+        raise ValueError(f"neighbour_dtype={name!r} is unknown; expected one of {list(NEIGHBOUR_DTYPES)}.")
+    if name == "auto":
+        return torch.bfloat16 if native_bf16() else torch.float32
+    return {"bfloat16": torch.bfloat16, "float32": torch.float32}[name]
+
 
 class HCGDDPGLoss(GoalDDPGLoss):
     """:class:`~torchrl_hcg.objectives.GoalDDPGLoss` whose bootstrap value is Eq. 6.
@@ -47,7 +84,9 @@ class HCGDDPGLoss(GoalDDPGLoss):
             :func:`~torchrl_hcg.objectives.bounds.hcg_next_value`.
         use_bound: False gives the plain DDPG target (ablation) while still logging F.
         neighbour_dtype: ``torch.bfloat16`` runs the neighbours' forward passes under CPU
-            autocast (see ``benchmarks/hcg_overhead.py`` for its error against fp32).
+            autocast (see ``benchmarks/hcg_overhead.py`` for its error against fp32); it pays
+            only on a CPU with native bf16, which :func:`resolve_neighbour_dtype` ``("auto")``
+            checks.
         **kwargs: passed to :class:`~torchrl_hcg.objectives.GoalDDPGLoss`.
 
     Examples:

@@ -27,7 +27,7 @@ from torchrl_hcg.envs import horizon as env_horizon
 from torchrl_hcg.modules import GOAL_INPUTS, GaussianEpsilonExploration, make_goal_actor_critic
 from torchrl_hcg.objectives.bounds import BOUND_MODES
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
-from torchrl_hcg.objectives.hcg import HCGDDPGLoss
+from torchrl_hcg.objectives.hcg import NEIGHBOUR_DTYPES, HCGDDPGLoss, resolve_neighbour_dtype
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer, LoopConfig
 from torchrl_hcg.trainers.hcg import P_VE_POINTS, HCGHook
 
@@ -114,7 +114,7 @@ def validate_config(cfg: Any) -> None:
         )
     for field, allowed in (
         ("hcg.bound_mode", BOUND_MODES),
-        ("hcg.neighbour_dtype", ("bfloat16", "float32")),
+        ("hcg.neighbour_dtype", NEIGHBOUR_DTYPES),
         ("hcg.p_ve_points", P_VE_POINTS),
     ):
         value = _get(cfg, field, allowed[0])
@@ -333,7 +333,8 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         )
     else:
         sampler = HERSampler("future", replay_k=replay_k)
-    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}[str(h("neighbour_dtype", "bfloat16"))]
+    dtype = resolve_neighbour_dtype(str(h("neighbour_dtype", "auto")))
+    logger.info("HCG neighbours' forward passes in %s (hcg.neighbour_dtype=%s)", dtype, h("neighbour_dtype", "auto"))
     loss = _ddpg_loss(
         cfg,
         ctx,
