@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _synthetic import random_walk_episodes  # noqa: E402
 
 from torchrl_hcg.objectives.bounds import lipschitz_bound  # noqa: E402
+from torchrl_hcg.objectives.hcg import NEIGHBOUR_DTYPES  # noqa: E402
 from torchrl_hcg.trainers import build_trainer  # noqa: E402
 
 
@@ -86,7 +87,7 @@ def parse_bench_args(doc: str, add_args=None):
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=str, default=None)
-    ap.add_argument("--neighbour-dtype", default="auto", choices=["auto", "bfloat16", "float32"],
+    ap.add_argument("--neighbour-dtype", default="auto", choices=NEIGHBOUR_DTYPES,
                     help="hcg.neighbour_dtype of the HCG training steps timed; (4) times both")
     if add_args is not None:
         add_args(ap)

@@ -23,7 +23,7 @@ def native_bf16() -> bool:
     """Whether this CPU computes bf16 matrix products natively (AVX-512-BF16 or AMX).
 
     Without either, PyTorch emulates bf16 on the CPU, and autocast is slower than fp32
-    (``benchmarks/hcg_overhead.py`` measured 12x on an AVX2 AMD EPYC, 0.53x on an AMX Xeon).
+    (``benchmarks/hcg_overhead.py`` measured 6-12x on an AVX2 AMD EPYC, 0.53x on an AMX Xeon).
 
     Examples:
         >>> isinstance(native_bf16(), bool)

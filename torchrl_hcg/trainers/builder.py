@@ -333,8 +333,9 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         )
     else:
         sampler = HERSampler("future", replay_k=replay_k)
-    dtype = resolve_neighbour_dtype(str(h("neighbour_dtype", "auto")))
-    logger.info("HCG neighbours' forward passes in %s (hcg.neighbour_dtype=%s)", dtype, h("neighbour_dtype", "auto"))
+    dtype_name = str(h("neighbour_dtype", "auto"))
+    dtype = resolve_neighbour_dtype(dtype_name)
+    logger.info("HCG neighbours' forward passes in %s (hcg.neighbour_dtype=%s)", dtype, dtype_name)
     loss = _ddpg_loss(
         cfg,
         ctx,
