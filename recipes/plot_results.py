@@ -42,10 +42,9 @@ def main(argv=None) -> int:
     ap.add_argument("--metrics-out", default=None, help="metrics PNG (default: OUT with _metrics)")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"])
     args = ap.parse_args(argv)
-    all_runs = load_runs(args.root, seeds=args.seeds)
-    runs = {k: v for k, v in all_runs.items()
-            if (args.tasks is None or k[0] in args.tasks)
-            and (k[1] in args.methods if args.methods else "," not in k[1])}
+    all_runs = {k: v for k, v in load_runs(args.root, seeds=args.seeds).items()
+                if args.tasks is None or k[0] in args.tasks}
+    runs = {k: v for k, v in all_runs.items() if (k[1] in args.methods if args.methods else "," not in k[1])}
     if not runs:
         raise SystemExit(f"no runs found under {args.root} (expected <task>/<method>/<seed>/metrics.jsonl)")
     figures = {"figure2_success": plot_curves(runs, args.out, max_x=args.max_steps)}

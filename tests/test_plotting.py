@@ -49,6 +49,29 @@ def test_plot_results_script_figure3_and_table(tmp_path):
     assert [m for _, m in runs] == ["hcg lipschitz=1", "hcg lipschitz=5.0 (default)", "hcg lipschitz=20", "her"]
 
 
+def test_ablation_keeps_only_tasks_with_a_variant(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torchrl_hcg.utils.plotting import ablation_runs
+
+    for task in ("A", "B", "C"):  # base and reference on three tasks, the variant on A and C
+        for method in ("her", "hcg") + (("hcg,hcg.curriculum=false",) if task != "B" else ()):
+            _write(tmp_path, task, method, 0, [0.0, 0.5 if task == "C" else 0.2])
+        (tmp_path / task / "hcg" / "seed0" / "config.yaml").write_text("hcg:\n  curriculum: true\n")
+    runs = ablation_runs(tmp_path, "hcg.curriculum")
+    assert sorted({t for t, _ in runs}) == ["A", "C"]
+    assert [m for t, m in runs if t == "A"] == ["hcg curriculum=True (default)", "hcg curriculum=false", "her"]
+    script = Path(__file__).resolve().parents[1] / "recipes" / "plot_results.py"
+    out = subprocess.run([sys.executable, str(script), str(tmp_path), str(tmp_path / "f2.png"), "--tasks", "A",
+                          "--budgets", "2000", "--ablation", "hcg.curriculum", "--wandb", "disabled"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    rows = [line for line in out.stdout.splitlines() if "curriculum=false" in line]
+    assert rows == ["| A | hcg,hcg.curriculum=false | 1 | 0.20 ± 0.00 | 0.100 | 0.100 (to 2000) | – |"]
+
+
 def test_load_runs_leaves_out_a_line_being_written(tmp_path):
     _write(tmp_path, "T", "her", 0, [0.1, 0.3])
     path = tmp_path / "T" / "her" / "seed0" / "metrics.jsonl"

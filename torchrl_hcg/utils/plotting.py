@@ -238,7 +238,9 @@ def ablation_runs(
     :func:`~torchrl_hcg.utils.grid.plan_grid` writes with ``vary``): ``<base>,<key>=<v>``
     variants and the ``base`` run itself (labelled with the value its ``config.yaml``
     holds, marked "default"), ordered by value, followed by the ``references`` methods.
-    ``runs`` is :func:`load_runs` of ``root`` when the caller has read it already.
+    Only tasks with at least one variant are kept (a task where only the base and the
+    references ran has nothing ablated). ``runs`` is :func:`load_runs` of ``root`` when
+    the caller has read it already.
 
     Examples:
         >>> import json, os, tempfile
@@ -255,7 +257,10 @@ def ablation_runs(
     runs = load_runs(root) if runs is None else runs
     short = key.split(".")[-1]
     found: list[tuple[tuple, tuple[str, str], list[list[dict]]]] = []
+    ablated = {task for task, method in runs if method.startswith(f"{base},{key}=")}
     for (task, method), seeds in runs.items():
+        if task not in ablated:
+            continue
         if method.startswith(f"{base},{key}="):
             value, note = method.split("=", 1)[1], ""
         elif method == base:
