@@ -65,6 +65,7 @@ hcg:
 ebp:
   clip_energy: 0.5
   temperature: 1.0        # episodes drawn with p ~ E^(1/(temperature + 0.01))
+  energy: trajectory      # trajectory: EBP's energy | constant: one energy for all episodes (= HER, a check)
 
 # Curriculum-guided HER (replay.kind=cher); defaults follow the CHER code (128 -> 64)
 cher:

@@ -344,6 +344,9 @@ class CHERSampler(HERSampler):
         offsets = torch.arange(groups, device=picked.device).unsqueeze(-1) * per_group
         # greedy order inside each group: the last group's latest picks are dropped first
         sel = (picked + offsets).reshape(-1)[:batch_size].to(ep.device)
+        # the kept set in draw order (the set is what CHER selects; its order is free): a
+        # selection that keeps every candidate then returns HER's batch unchanged
+        sel = sel.sort().values
         self.learning_step += 1
         self.last_num_candidates = n
         self.last_lambda = lam

@@ -156,7 +156,9 @@ class EBPSampler(HERSampler):
     ``t`` uniform in ``[0, T-1]``, then a HER ``future`` goal with probability
     ``1 − 1/(1 + replay_k)`` (same ``info``/``last_draw`` contract as
     :class:`~torchrl_hcg.data.HERSampler`, so :class:`~torchrl_hcg.data.HERRelabel`
-    applies it). If every stored energy is zero the rows are drawn uniformly.
+    applies it). If every stored energy is equal (zero included) the rows are drawn
+    uniformly with the same draws as :class:`~torchrl_hcg.data.HERSampler`, so EBP without
+    an energy signal gives HER's batches bit for bit (``tests/test_equivalence.py``).
 
     TorchRL calls ``sampler.extend(index)`` after each write without the storage, so
     :meth:`extend` only marks the written rows stale; the next :meth:`sample` reads the
@@ -335,8 +337,13 @@ class EBPSampler(HERSampler):
 
         With the segment tree a draw costs O(log N) per sample (no pass over all rows).
         """
+        energy = self._energy[:num_episodes]
+        if num_episodes and bool((energy == energy[0]).all()):
+            # equal energies (all zero included): uniform rows, drawn exactly as HERSampler
+            # draws them, so EBP without an energy signal is HER batch for batch
+            return self._randint(num_episodes, batch_size)
         if self._tree is None:
-            priority = self._energy[:num_episodes].pow(self.exponent)
+            priority = energy.pow(self.exponent)
             if not float(priority.sum()) > 0.0:  # every energy is zero: uniform, no 0/0
                 return self._randint(num_episodes, batch_size)
             return torch.multinomial(priority, batch_size, replacement=True, generator=self._generator())

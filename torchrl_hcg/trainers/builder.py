@@ -374,6 +374,15 @@ def _her_parts(cfg: Any, ctx: dict, sampler: HERSampler) -> dict:
     }
 
 
+#: ``ebp.energy``: the trajectory energy of EBP, or one equal energy for every episode (the
+#: degenerate setting that must reproduce HER batch for batch, ``tests/test_equivalence.py``)
+EBP_ENERGIES = ("trajectory", "constant")
+
+
+def _constant_energy(trajectories: torch.Tensor) -> torch.Tensor:
+    return torch.ones(trajectories.shape[0], dtype=torch.float64)
+
+
 @register_replay_kind("ebp")
 def _ebp(cfg: Any, ctx: dict) -> dict:
     """HER with Energy-Based Prioritization (Zhao & Tresp, 2018): episodes drawn by
@@ -383,9 +392,13 @@ def _ebp(cfg: Any, ctx: dict) -> dict:
     name = _get(cfg, "env.name")
     # FetchReach's achieved goal is the gripper, not an object: EBP defines no energy there
     family = "fetch_reach" if str(name).startswith("FetchReach") else task_family(name)
+    energy = str(_get(cfg, "ebp.energy", "trajectory"))
+    if energy not in EBP_ENERGIES:
+        raise ValueError(f"Config field ebp.energy={energy!r} is unknown; expected one of {list(EBP_ENERGIES)}.")
     try:
         sampler = EBPSampler(
             family,
+            energy_fn=_constant_energy if energy == "constant" else None,
             clip_energy=_get(cfg, "ebp.clip_energy", 0.5),
             temperature=float(_get(cfg, "ebp.temperature", 1.0)),
             replay_k=float(_get(cfg, "replay.replay_k", 4)),
