@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint demo install bench clean
+.PHONY: test test-fast lint demo install bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -14,8 +14,13 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# everything: unit, doctests, learning checks, recipe/grid subprocesses, the README example (CI)
 test: $(STAMP)
 	$(PY) -m pytest -q --doctest-modules torchrl_hcg tests
+
+# the dev loop: the same without the tests marked @pytest.mark.slow (<= 3 min on 2 cores)
+test-fast: $(STAMP)
+	$(PY) -m pytest -q --doctest-modules torchrl_hcg tests -m "not slow"
 
 # ruff with the rules in pyproject.toml (CI runs it after the tests)
 lint: $(STAMP)

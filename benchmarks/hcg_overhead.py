@@ -46,12 +46,13 @@ def _cpu() -> str:
     return platform.processor()
 
 
-def _trainer(kind: str, size: int, seed: int, extra: dict):
+def _trainer(kind: str, size: int, seed: int, extra: dict, batch: int = 256, optim: dict | None = None):
     cfg = {
         "seed": seed,
         "env": {"name": "FetchPush-v4"},
         "replay": {"kind": kind, "size": size},
-        "trainer": {"updates_per_cycle": 40, "batch_size": 256},
+        "trainer": {"updates_per_cycle": 40, "batch_size": batch},
+        "optim": dict(optim or {}),
         "hcg": extra,
     }
     return build_trainer(cfg)
@@ -97,15 +98,24 @@ def parse_bench_args(doc: str, add_args=None):
     return args, 100_000 if args.quick else 1_000_000, args.repeats or (3 if args.quick else 5)
 
 
+def _step_args(ap) -> None:
+    ap.add_argument("--batch", type=int, default=256,
+                    help="trainer.batch_size of the steps timed in (1) (the paper's scale: 5120); (2) queries 256")
+    ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
+                    help="optim.precision of both trainers (default fp32, the recipe's)")
+
+
 def main() -> None:
-    args, size, repeats = parse_bench_args(__doc__)
+    args, size, repeats = parse_bench_args(__doc__, _step_args)
     n_eps = size // 50
     print(f"machine: {_cpu()}, {torch.get_num_threads()} torch thread(s), faiss threads {args.threads}")
     print(f"torch {torch.__version__}, faiss {faiss.__version__}, python {platform.python_version()}")
-    print(f"buffer: {size} transitions ({n_eps} synthetic FetchPush-sized episodes), batch 256")
+    print(f"buffer: {size} transitions ({n_eps} synthetic FetchPush-sized episodes), batch {args.batch}, "
+          f"optim.precision={args.precision}")
 
-    her = _trainer("her", size, 0, {})
-    hcg = _trainer("hcg", size, 0, {"neighbour_dtype": args.neighbour_dtype})
+    optim = {"precision": args.precision}
+    her = _trainer("her", size, 0, {}, batch=args.batch, optim=optim)
+    hcg = _trainer("hcg", size, 0, {"neighbour_dtype": args.neighbour_dtype}, batch=args.batch, optim=optim)
     _fill(her, n_eps)
     _fill(hcg, n_eps)
     hook = hcg.hooks[0]

@@ -1,13 +1,20 @@
 """Throughput benchmark of torchrl-hcg against plain references, measured in one run.
 
-Three ratios (ours / reference), each with a goal:
+Ratios (ours / reference), each with a goal (issue 21):
 
 (a) collector     env steps/s of the trainer's TorchRL collector (exploring policy) over a
-                  raw gymnasium loop that calls the same actor network per step.   goal >= 0.8
-(b) update        gradient steps/s of ``trainer.update()`` (buffer sampling + HER relabel +
-                  loss + backward + Adam) over a minimal plain-PyTorch DDPG update.  goal >= 0.9
+                  raw gymnasium loop that calls the same actor network per step.   goal >= 0.9
+(b) update        gradient steps/s of ``trainer.update()`` at batch 256 (buffer sampling + HER
+                  relabel + loss + backward + Adam) over a minimal plain-PyTorch fp32 DDPG
+                  update, per update mode: fp32 (the recipe's exact default), fp32-fast
+                  (fused Adam + block sampling), bf16 (autocast matmuls).  goal >= 1.0 fp32,
+                  >= 1.8 bf16 (only where the CPU has native bf16)
 (c) train loop    env steps/s of collect()+update() cycles over Stable-Baselines3
                   DDPG + HerReplayBuffer with matched settings.                    goal >= 2
+(d) samples/s     of the update at batch 256 and 5120, fp32-fast and bf16, over the plain
+                  fp32 update at the same batch.                goal >= 1.0 fp32, >= 1.8 bf16
+(e) paper loop    env steps/s of collect()+update() at the paper's scale in one process (40
+                  episodes, then 40 updates of batch 5120 per cycle): bf16 over fp32 (info)
 
 The machine may be shared: every measurement is repeated and the ours/reference
 measurements alternate inside each repeat; the printed numbers are medians. This is a
@@ -44,7 +51,17 @@ from torch import nn
 # run from a checkout without installing the package
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-GOALS = {"collector": 0.8, "update": 0.9, "train_loop": 2.0}
+GOALS = {"collector": 0.9, "train_loop": 2.0}
+MODE_GOALS = {"fp32": 1.0, "fp32-fast": 1.0, "fp32-compile": 1.0, "bf16": 1.8, "bf16-compile": 1.8}
+
+#: update modes: the trainer's ``optim`` config fields (see recipes/config/ddpg_hcg.yaml)
+MODES: dict[str, dict] = {
+    "fp32": {},  # the recipe's default: exact fp32, single-tensor Adam, one sample call per batch
+    "fp32-fast": {"fused": True, "sample_block": True},
+    "bf16": {"precision": "bf16", "sample_block": True},  # fused: auto -> fused Adam
+    "fp32-compile": {"fused": True, "sample_block": True, "compile": True},
+    "bf16-compile": {"precision": "bf16", "sample_block": True, "compile": True},
+}
 
 
 @dataclass
@@ -56,10 +73,16 @@ class Sizes:
     b_prefill_episodes: int
     c_steps: int  # env steps per (c) measurement (a multiple of 2*T)
     c_warm_episodes: int  # untimed warm-up (also SB3's learning_starts, in episodes)
+    d_updates: int = 4  # updates_per_cycle of the batch-5120 (d) trainers; one update() call per measurement
+    e_episodes: int = 40  # (e) episodes per cycle
+    e_updates: int = 40  # (e) updates of batch 5120 per cycle
+    e_cycles: int = 1  # (e) cycles per measurement
 
 
-FULL = Sizes(repeats=3, a_steps=1000, b_updates=40, b_calls=2, b_prefill_episodes=20, c_steps=2000, c_warm_episodes=6)
-QUICK = Sizes(repeats=2, a_steps=300, b_updates=40, b_calls=1, b_prefill_episodes=6, c_steps=400, c_warm_episodes=4)
+FULL = Sizes(repeats=3, a_steps=1000, b_updates=40, b_calls=1, b_prefill_episodes=20, c_steps=2000, c_warm_episodes=6,
+             d_updates=4)
+QUICK = Sizes(repeats=2, a_steps=300, b_updates=40, b_calls=1, b_prefill_episodes=6, c_steps=400, c_warm_episodes=4,
+              d_updates=2, e_episodes=4, e_updates=4)
 
 
 # ---------------------------------------------------------------------- machine / versions
@@ -85,7 +108,7 @@ def machine_info(threads: int) -> dict[str, Any]:
         load = (float("nan"),) * 3
     return {
         "cpu": cpu,
-        "isa": [f for f in ("avx2", "avx512f", "amx_bf16") if f in flags],
+        "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
         "cores": os.cpu_count(),
         "usable_cores": usable,
         "torch_threads": torch.get_num_threads(),
@@ -116,17 +139,19 @@ def timed(fn: Callable[[], float]) -> float:
     return count / (time.perf_counter() - t0)
 
 
-def trainer_config(env_id: str, *, updates: int, replay_size: int = 1_000_000) -> dict:
+def trainer_config(env_id: str, *, updates: int, replay_size: int = 1_000_000, batch: int = 256,
+                   episodes: int = 2, optim: dict | None = None) -> dict:
     return {
         "seed": 0,
         "device": "cpu",
         "env": {"name": env_id, "num_workers": 1},
         "replay": {"kind": "her", "strategy": "future", "replay_k": 4, "size": replay_size},
         "model": {"hidden": [256, 256, 256]},
+        "optim": dict(optim or {}),
         "trainer": {
-            "episodes_per_cycle": 2,
+            "episodes_per_cycle": episodes,
             "updates_per_cycle": updates,
-            "batch_size": 256,
+            "batch_size": batch,
             "test_episodes": 1,
             "checkpoint_every": 0,
         },
@@ -216,7 +241,7 @@ class PlainDDPG:
     """Minimal plain-PyTorch DDPG update: nn.Sequential MLPs, a random pre-made batch."""
 
     def __init__(self, in_dim: int, action_dim: int, hidden=(256, 256, 256), batch: int = 256, gamma: float = 0.98,
-                 polyak: float = 0.95, updates_per_target: int = 40) -> None:
+                 polyak: float = 0.95, updates_per_target: int = 40, bf16: bool = False) -> None:
         def mlp(i: int, o: int) -> nn.Sequential:
             layers, d = [], i
             for h in hidden:
@@ -230,8 +255,10 @@ class PlainDDPG:
         self.critic = mlp(in_dim + action_dim, 1)
         self.actor_t = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_t = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=1e-3)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=1e-3)
+        adam = {"fused": True} if bf16 else {}  # the fp32 reference keeps PyTorch's default Adam
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=1e-3, **adam)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=1e-3, **adam)
+        self.bf16 = bf16
         self.s = torch.randn(batch, in_dim, generator=g)
         self.a = torch.rand(batch, action_dim, generator=g) * 2 - 1
         self.r = -(torch.rand(batch, 1, generator=g) < 0.5).float()
@@ -240,6 +267,8 @@ class PlainDDPG:
         self.clip = -1.0 / (1.0 - gamma)
 
     def step(self) -> None:
+        if self.bf16:
+            return self._step_bf16()
         with torch.no_grad():
             q2 = self.critic_t(torch.cat([self.s2, torch.tanh(self.actor_t(self.s2))], -1))
             y = (self.r + self.gamma * q2).clamp(self.clip, 0.0)
@@ -252,6 +281,24 @@ class PlainDDPG:
         actor_loss = -self.critic(torch.cat([self.s, pi], -1)).mean() + pi.pow(2).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
+        self.actor_opt.step()
+
+    def _step_bf16(self) -> None:
+        """The same update with bf16-autocast network calls, fp32 losses, one backward and fused Adam."""
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            with torch.no_grad():
+                q2 = self.critic_t(torch.cat([self.s2, torch.tanh(self.actor_t(self.s2))], -1)).float()
+            y = (self.r + self.gamma * q2).clamp(self.clip, 0.0)
+            q = self.critic(torch.cat([self.s, self.a], -1)).float()
+            pi = torch.tanh(self.actor(self.s))
+            self.critic.requires_grad_(False)
+            actor_q = self.critic(torch.cat([self.s, pi], -1)).float()
+            self.critic.requires_grad_(True)
+        loss = (q - y).pow(2).mean() - actor_q.mean() + pi.float().pow(2).mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        self.actor_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
         self.actor_opt.step()
 
     @torch.no_grad()
@@ -269,43 +316,109 @@ class PlainDDPG:
 
 
 class UpdateBench:
-    def __init__(self, env_id: str, sizes: Sizes) -> None:
+    """Ours: ``trainer.update()`` of one trainer per update mode, all on the same pre-filled
+    episodes and normaliser statistics. Reference: :class:`PlainDDPG` fp32 at the same batch
+    (and, for information, plain bf16 + fused Adam: the machine's bf16 ceiling)."""
+
+    def __init__(self, env_id: str, sizes: Sizes, *, batch: int, updates: int, calls: int, modes: list[str],
+                 plain_bf16: bool) -> None:
         from torchrl_hcg.trainers import build_trainer
 
-        self.trainer = build_trainer(trainer_config(env_id, updates=sizes.b_updates))
-        for _ in range(max(1, sizes.b_prefill_episodes // self.trainer.config.episodes_per_cycle)):
-            self.trainer.collect()
-        self.calls = sizes.b_calls
-        norm = self.trainer.normalizer
-        action_dim = self.trainer.collector.env.action_spec.shape[-1]
-        self.plain = PlainDDPG(norm.feature_dim, action_dim, updates_per_target=sizes.b_updates)
-        self.n = sizes.b_updates
-        self.trainer.update()  # warm-up
-        self.plain.run(self.n)
-
-    def ours(self) -> float:
-        tr = self.trainer
-
-        def run() -> int:
-            g0 = tr.counters.grad_steps
-            for _ in range(self.calls):
+        self.trainers: dict[str, Any] = {}
+        episodes, norm_state = [], None
+        for mode in modes:
+            cfg = trainer_config(env_id, updates=updates, replay_size=200_000, batch=batch, optim=MODES[mode])
+            tr = build_trainer(cfg)
+            if not episodes:
+                for _ in range(max(1, sizes.b_prefill_episodes // tr.config.episodes_per_cycle)):
+                    episodes.append(tr.collect())
+                norm_state = tr.normalizer.state_dict()
+            else:
+                for eps in episodes:
+                    tr.replay_buffer.extend(eps)
+                tr.normalizer.load_state_dict(norm_state)
+            t0 = time.perf_counter()
+            tr.update()  # warm-up (and, for compile modes, the compilation)
+            if "compile" in mode:
                 tr.update()
-            return tr.counters.grad_steps - g0
+                print(f"  {mode} at batch {batch}: warm-up incl. compilation {time.perf_counter() - t0:.1f} s",
+                      flush=True)
+            self.trainers[mode] = tr
+        self.calls = calls
+        self.batch = batch
+        action_dim = tr.collector.env.action_spec.shape[-1]
+        feat = tr.normalizer.feature_dim
+        self.plain = PlainDDPG(feat, action_dim, batch=batch, updates_per_target=updates)
+        self.plain_bf16 = PlainDDPG(feat, action_dim, batch=batch, updates_per_target=updates, bf16=True) \
+            if plain_bf16 else None
+        self.n = updates
+        self.plain.run(self.n)
+        if self.plain_bf16 is not None:
+            self.plain_bf16.run(self.n)
 
-        return timed(run)
+    def ours(self, mode: str) -> Callable[[], float]:
+        tr = self.trainers[mode]
+
+        def measure() -> float:
+            def run() -> int:
+                g0 = tr.counters.grad_steps
+                for _ in range(self.calls):
+                    tr.update()
+                return tr.counters.grad_steps - g0
+
+            return timed(run)
+
+        return measure
 
     def ref(self) -> float:
         return timed(lambda: self.plain.run(self.n * self.calls))
+
+    def ref_bf16(self) -> float:
+        return timed(lambda: self.plain_bf16.run(self.n * self.calls))
+
+
+# ---------------------------------------------------------------------- (e) paper-scale loop
+class PaperLoopBench:
+    """collect()+update() cycles at the paper's scale in one process: 40 episodes, then 40
+    updates of batch 5120 (20 MPI workers x 2 rollouts, each averaging batch 256), per mode."""
+
+    def __init__(self, env_id: str, sizes: Sizes, modes: list[str]) -> None:
+        from torchrl_hcg.trainers import build_trainer
+
+        self.trainers = {}
+        for mode in modes:
+            cfg = trainer_config(env_id, updates=sizes.e_updates, batch=5120, episodes=sizes.e_episodes,
+                                 optim=MODES[mode])
+            tr = build_trainer(cfg)
+            tr.collect()  # untimed warm-up cycle
+            tr.update()
+            self.trainers[mode] = tr
+        self.cycles = sizes.e_cycles
+
+    def ours(self, mode: str) -> Callable[[], float]:
+        tr = self.trainers[mode]
+
+        def measure() -> float:
+            def run() -> int:
+                s0 = tr.counters.env_steps
+                for _ in range(self.cycles):
+                    tr.collect()
+                    tr.update()
+                return tr.counters.env_steps - s0
+
+            return timed(run)
+
+        return measure
 
 
 # ---------------------------------------------------------------------- (c) training loop
 class LoopBench:
     """Ours: collect()+update() cycles (2 episodes, 40 updates). Reference: SB3 DDPG + HER."""
 
-    def __init__(self, env_id: str, sizes: Sizes, threads: int) -> None:
+    def __init__(self, env_id: str, sizes: Sizes, threads: int, optim: dict | None = None) -> None:
         from torchrl_hcg.trainers import build_trainer
 
-        self.trainer = build_trainer(trainer_config(env_id, updates=40))
+        self.trainer = build_trainer(trainer_config(env_id, updates=40, optim=optim))
         self.T = self.trainer.horizon
         per_cycle = self.trainer.config.episodes_per_cycle * self.T
         self.cycles = max(1, round(sizes.c_steps / per_cycle))
@@ -378,21 +491,61 @@ class LoopBench:
         return timed(run)
 
 
+# ---------------------------------------------------------------------- Q error of bf16
+@torch.no_grad()
+def q_error(trainer: Any, n: int = 1024) -> dict[str, float]:
+    """Q(s, a) and the clipped target of ``n`` transitions sampled from ``trainer``'s buffer,
+    in bf16 against fp32 (the same networks, the loss's :meth:`set_precision`)."""
+    loss = trainer.loss
+    batch = trainer.replay_buffer.sample(n)
+    old = loss.matmul_dtype
+    out = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        loss.set_precision(dtype)
+        out[dtype] = (loss.call_net("value", batch).squeeze(-1), loss.value_target(batch)[0])
+    loss.set_precision(old)
+    (q32, y32), (q16, y16) = out[torch.float32], out[torch.bfloat16]
+    dq, dy = (q16 - q32).abs(), (y16 - y32).abs()
+    return {"q_mean": q32.mean().item(), "q_std": q32.std().item(), "dq_max": dq.max().item(),
+            "dq_mean": dq.mean().item(), "dq_rel_mean": (dq.mean() / q32.abs().mean().clamp_min(1e-12)).item(),
+            "dtarget_max": dy.max().item(), "dtarget_mean": dy.mean().item()}
+
+
 # ---------------------------------------------------------------------- main
 def median(xs: list[float]) -> float:
     return statistics.median(xs) if xs else float("nan")
 
 
+@dataclass
+class Group:
+    """A reference and its candidates. Every repeat measures each candidate right next to
+    its own reference measurement (which goes first alternates), so a ratio is taken over
+    two adjacent measurements: on a shared machine the load drifts less within a pair than
+    across a repeat."""
+
+    ref: Callable[[], float]
+    cands: dict[str, Callable[[], float]]
+    repeats: int
+
+
 def main(argv: list[str] | None = None) -> int:
+    from torchrl_hcg.objectives.hcg import native_bf16
+
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--env", default="FetchReach-v4", help="goal env id (default FetchReach-v4)")
-    p.add_argument("--quick", action="store_true", help="short smoke mode (< 60 s)")
+    p.add_argument("--quick", action="store_true", help="short smoke mode (< 90 s)")
     p.add_argument("--json", metavar="PATH", help="also write the numbers to PATH")
     p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads of the measured process (default 1)")
-    p.add_argument("--repeats", type=int, default=None, help="override the number of repeats")
-    p.add_argument("--only", default="abc", help="subset of the ratios to run, e.g. 'ab' (default abc)")
+    p.add_argument("--repeats", type=int, default=None,
+                   help="override the number of repeats ((b) and (d) use 3x as many short ones)")
+    p.add_argument("--only", default="abcde", help="subset of the ratios to run, e.g. 'bd' (default abcde)")
+    p.add_argument("--compile", action="store_true",
+                   help="also measure the torch.compile modes in (b) (compilation takes about a minute each)")
+    p.add_argument("--bf16", choices=("auto", "on", "off"), default="auto",
+                   help="measure the bf16 modes: auto = only on a CPU with native bf16 (default)")
+    p.add_argument("--c-mode", choices=sorted(MODES), default="fp32", help="update mode of ours in (c) (default fp32)")
     args = p.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -404,10 +557,14 @@ def main(argv: list[str] | None = None) -> int:
 
     info = machine_info(args.threads)
     vers = versions()
+    native = native_bf16()
+    bf16 = args.bf16 == "on" or (args.bf16 == "auto" and native)
+    info["native_bf16"] = native
     print(f"machine: {info['cpu']} ({', '.join(info['isa']) or 'no avx2'}), {info['cores']} cores "
           f"({info['usable_cores']} usable), torch threads {info['torch_threads']}, loadavg {info['loadavg']}")
     print("versions: " + ", ".join(f"{k} {v}" for k, v in vers.items()) + f", python {info['python']}")
-    print(f"env {args.env}, mode {'quick' if args.quick else 'full'}, {sizes.repeats} repeats, medians reported")
+    print(f"env {args.env}, mode {'quick' if args.quick else 'full'}, {sizes.repeats} repeats, medians reported; "
+          f"native bf16: {native}, bf16 modes {'measured' if bf16 else 'skipped'}")
 
     sb3_ok = True
     if "c" in args.only:
@@ -418,74 +575,144 @@ def main(argv: list[str] | None = None) -> int:
             print("SKIP (c): stable-baselines3 is not importable; install it with "
                   "`.venv/bin/pip install \"stable-baselines3>=2.3\"` (the project's `bench` extra).")
 
-    benches: dict[str, tuple[Callable[[], float], Callable[[], float]]] = {}
+    modes = ["fp32", "fp32-fast"] + (["bf16"] if bf16 else [])
+    if args.compile:
+        modes += ["fp32-compile"] + (["bf16-compile"] if bf16 else [])
+    groups: dict[str, Group] = {}
     extra: dict[str, Callable[[], float]] = {}
     t0 = time.perf_counter()
     if "a" in args.only:
         a = CollectorBench(args.env, sizes.a_steps)
-        benches["collector"] = (a.ours, a.raw)
+        groups["collector"] = Group(a.raw, {"ours": a.ours}, sizes.repeats)
         extra["trainer.collect() env steps/s (collector + buffer extend + normaliser)"] = a.collect
-    if "b" in args.only:
-        b = UpdateBench(args.env, sizes)
-        benches["update"] = (b.ours, b.ref)
+    b256 = b5120 = None
+    if "b" in args.only or "d" in args.only:
+        b256 = UpdateBench(args.env, sizes, batch=256, updates=sizes.b_updates, calls=sizes.b_calls, modes=modes,
+                           plain_bf16=bf16)
+        groups["update_256"] = Group(b256.ref, {m: b256.ours(m) for m in modes}, 3 * sizes.repeats)
+        if bf16:
+            groups["update_256"].cands["plain-bf16"] = b256.ref_bf16
+    if "d" in args.only:
+        m5120 = ["fp32", "fp32-fast"] + (["bf16"] if bf16 else [])
+        b5120 = UpdateBench(args.env, sizes, batch=5120, updates=sizes.d_updates, calls=1, modes=m5120,
+                            plain_bf16=bf16)
+        groups["update_5120"] = Group(b5120.ref, {m: b5120.ours(m) for m in m5120}, 3 * sizes.repeats)
+        if bf16:
+            groups["update_5120"].cands["plain-bf16"] = b5120.ref_bf16
     if "c" in args.only and sb3_ok:
-        c = LoopBench(args.env, sizes, args.threads)
-        benches["train_loop"] = (c.ours, c.ref)
+        c = LoopBench(args.env, sizes, args.threads, optim=MODES[args.c_mode])
+        groups["train_loop"] = Group(c.ref, {"ours": c.ours}, sizes.repeats)
+    if "e" in args.only:
+        e = PaperLoopBench(args.env, sizes, ["fp32"] + (["bf16"] if bf16 else []))
+        loops = {m: e.ours(m) for m in e.trainers}
+        groups["paper_loop"] = Group(loops.pop("fp32"), loops, sizes.repeats)
     torch.set_num_threads(args.threads)
     print(f"setup {time.perf_counter() - t0:.1f} s")
 
-    results: dict[str, dict[str, list[float]]] = {k: {"ours": [], "ref": []} for k in benches}
+    results: dict[str, dict[str, list[float]]] = {g: {"ref": [], **{k: [] for k in v.cands}} for g, v in groups.items()}
+    pairs: dict[str, dict[str, list[float]]] = {g: {k: [] for k in v.cands} for g, v in groups.items()}
     extras: dict[str, list[float]] = {k: [] for k in extra}
-    for r in range(sizes.repeats):
-        for name, (ours, ref) in benches.items():
-            # alternate which side goes first so that drifting load hits both alike
-            order = [("ours", ours), ("ref", ref)] if r % 2 == 0 else [("ref", ref), ("ours", ours)]
-            for side, fn in order:
-                results[name][side].append(fn())
-        for name, fn in extra.items():
-            extras[name].append(fn())
-        print(f"  repeat {r + 1}/{sizes.repeats}: " + ", ".join(
-            f"{n} {v['ours'][-1]:.1f}/{v['ref'][-1]:.1f}" for n, v in results.items()), flush=True)
+    for name, group in groups.items():
+        for r in range(group.repeats):
+            if not group.cands:  # (e) without bf16: the fp32 loop alone
+                results[name]["ref"].append(group.ref())
+            for j, (cand, fn) in enumerate(group.cands.items()):
+                if (r + j) % 2:
+                    ref_v = group.ref()
+                    cand_v = fn()
+                else:
+                    cand_v = fn()
+                    ref_v = group.ref()
+                results[name]["ref"].append(ref_v)
+                results[name][cand].append(cand_v)
+                pairs[name][cand].append(cand_v / ref_v)
+            if name == "collector":
+                for ename, efn in extra.items():
+                    extras[ename].append(efn())
+            print(f"  {name} repeat {r + 1}/{group.repeats}: ref={results[name]['ref'][-1]:.1f} " + " ".join(
+                f"{k}={v[-1]:.1f}" for k, v in results[name].items() if k != "ref"), flush=True)
 
-    labels = {
-        "collector": ("(a) collector env steps/s", "raw gymnasium + same actor"),
-        "update": ("(b) gradient steps/s", "plain PyTorch DDPG update"),
-        "train_loop": ("(c) train loop env steps/s", "SB3 DDPG + HerReplayBuffer"),
-    }
     print()
-    print(f"{'name':<28} {'ours':>9} {'reference':>10} {'ratio':>7} {'goal':>7}  result   (reference = ...)")
+    print(f"{'name':<52} {'ours':>10} {'reference':>10} {'ratio':>7} {'goal':>7}  result   (reference = ...)")
     summary: dict[str, Any] = {}
-    for name, v in results.items():
-        ours_m, ref_m = median(v["ours"]), median(v["ref"])
-        ratio = ours_m / ref_m
-        goal = GOALS[name]
-        verdict = "PASS" if ratio >= goal else "FAIL"
-        label, ref_label = labels[name]
-        print(f"{label:<28} {ours_m:>9.1f} {ref_m:>10.1f} {ratio:>7.2f} {'>= ' + str(goal):>7}  "
-              f"{verdict:<7}  ({ref_label})")
-        summary[name] = {
-            "ours": ours_m, "reference": ref_m, "ratio": ratio, "goal": goal, "pass": ratio >= goal,
-            "ours_runs": v["ours"], "reference_runs": v["ref"],
-            "ratio_runs": [o / f for o, f in zip(v["ours"], v["ref"])],
+
+    def row(key: str, label: str, ours: list[float], ref: list[float] | None, goal: float | None, ref_label: str,
+            scale: float = 1.0, ratios: list[float] | None = None) -> None:
+        """ours and reference: medians over their measurements; ratio: the median over the
+        adjacent (candidate, reference) pairs."""
+        ours_m = median(ours) * scale
+        ref_m = median(ref) * scale if ref else float("nan")
+        ratio = median(ratios) if ratios else float("nan")
+        verdict = "info" if goal is None or not ref else ("PASS" if ratio >= goal else "FAIL")
+        goal_s = "-" if goal is None else f">= {goal}"
+        ratio_s = f"{ratio:>7.2f}" if ref else f"{'-':>7}"
+        ref_s = f"{ref_m:>10.1f}" if ref else f"{'-':>10}"
+        print(f"{label:<52} {ours_m:>10.1f} {ref_s} {ratio_s} {goal_s:>7}  {verdict:<7}  ({ref_label})")
+        summary[key] = {
+            "ours": ours_m, "reference": ref_m if ref else None, "ratio": ratio if ref else None, "goal": goal,
+            "pass": (ratio >= goal) if (goal is not None and ref) else None,
+            "ours_runs": [x * scale for x in ours], "reference_runs": [x * scale for x in ref] if ref else None,
+            "ratio_runs": ratios,
         }
+
+    if "collector" in results:
+        v = results["collector"]
+        row("collector", "(a) collector env steps/s", v["ours"], v["ref"], GOALS["collector"],
+            "raw gymnasium + same actor", ratios=pairs["collector"]["ours"])
+    if "update_256" in results and "b" in args.only:
+        v = results["update_256"]
+        for m in modes:
+            row(f"update_{m}", f"(b) gradient steps/s, batch 256, {m}", v[m], v["ref"], MODE_GOALS[m],
+                "plain PyTorch fp32 DDPG update", ratios=pairs["update_256"][m])
+        if "plain-bf16" in v:
+            row("update_plain_bf16", "(b) info: plain PyTorch bf16, batch 256", v["plain-bf16"], v["ref"], None,
+                "plain PyTorch fp32", ratios=pairs["update_256"]["plain-bf16"])
+    if "d" in args.only:
+        for batch, key in ((256, "update_256"), (5120, "update_5120")):
+            v = results[key]
+            for m in [k for k in v if k not in ("ref", "plain-bf16") and "compile" not in k]:
+                row(f"samples_{batch}_{m}", f"(d) samples/s of the update, batch {batch}, {m}", v[m], v["ref"],
+                    MODE_GOALS[m], f"plain PyTorch fp32, batch {batch}", scale=batch, ratios=pairs[key][m])
+            if "plain-bf16" in v:
+                row(f"samples_{batch}_plain_bf16", f"(d) info: plain PyTorch bf16, batch {batch}", v["plain-bf16"],
+                    v["ref"], None, "plain PyTorch fp32", scale=batch, ratios=pairs[key]["plain-bf16"])
+    if "train_loop" in results:
+        v = results["train_loop"]
+        row("train_loop", f"(c) train loop env steps/s ({args.c_mode})", v["ours"], v["ref"], GOALS["train_loop"],
+            "SB3 DDPG + HerReplayBuffer", ratios=pairs["train_loop"]["ours"])
+    if "paper_loop" in results:
+        v = results["paper_loop"]
+        row("paper_loop_fp32", "(e) paper-scale loop env steps/s, fp32", v["ref"], None, None,
+            f"{sizes.e_episodes} episodes + {sizes.e_updates} updates of batch 5120 per cycle")
+        if "bf16" in v:
+            row("paper_loop_bf16", "(e) paper-scale loop env steps/s, bf16", v["bf16"], v["ref"], None,
+                "the same loop in fp32", ratios=pairs["paper_loop"]["bf16"])
     for name, xs in extras.items():
         print(f"info: {name}: {median(xs):.1f}")
-    if "train_loop" in benches:
+    if "train_loop" in groups:
         # sanity check that both loops did the same work: 40 gradient steps per 100 env steps
         ours_ratio = c.work["ours"][1] / c.work["ours"][0]
         sb3_ratio = c.work["sb3"][1] / c.work["sb3"][0]
         print(f"info: (c) gradient steps per env step in the timed part: ours {ours_ratio:.3f}, SB3 {sb3_ratio:.3f}; "
               f"torch threads at the end {torch.get_num_threads()}")
         summary["train_loop"]["grad_steps_per_env_step"] = {"ours": ours_ratio, "sb3": sb3_ratio}
+    if b256 is not None:
+        err = q_error(b256.trainers["fp32"])
+        summary["q_error_bf16"] = err
+        print(f"info: bf16 against fp32 on 1024 sampled transitions (fp32 trainer after the (b) updates; Q mean "
+              f"{err['q_mean']:.3f}, std {err['q_std']:.3f}): |dQ| max {err['dq_max']:.4f}, mean {err['dq_mean']:.4f} "
+              f"({100 * err['dq_rel_mean']:.2f} % of |Q|); |d target| max {err['dtarget_max']:.4f}, "
+              f"mean {err['dtarget_mean']:.4f}")
     if "c" in args.only and not sb3_ok:
         print("(c) train loop env steps/s: SKIPPED (stable-baselines3 not installed)")
     elapsed = time.perf_counter() - t_start
-    print(f"total {elapsed:.1f} s")
+    info["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
+    print(f"total {elapsed:.1f} s, loadavg at the end {info['loadavg_end']}")
 
     if args.json:
         out = {
             "env": args.env, "mode": "quick" if args.quick else "full", "sizes": vars(sizes),
-            "machine": info, "versions": vers, "results": summary,
+            "machine": info, "versions": vers, "update_modes": {m: MODES[m] for m in modes}, "results": summary,
             "extra": {k: {"median": median(v), "runs": v} for k, v in extras.items()},
             "elapsed_s": elapsed,
         }

@@ -19,14 +19,17 @@ from torchrl_hcg.trainers.run import train_from_config
 
 @hydra.main(config_path="config", config_name="ddpg_hcg", version_base=None)
 def main(cfg: DictConfig) -> dict:
-    per_epoch = int(cfg.trainer.cycles_per_epoch)
-    state = {"bar": None, "success": float("nan")}
+    state = {"bar": None, "success": float("nan"), "progress": bool(cfg.logger.progress)}
+
+    def on_start(run_cfg: DictConfig, trainer) -> None:
+        state["progress"] = bool(run_cfg.logger.progress)  # a resume's config is the saved one
 
     def on_cycle(trainer) -> None:
         c = trainer.counters
+        per_epoch = trainer.config.cycles_per_epoch
         if state["bar"] is None:  # created at the first cycle, so a resumed run starts where it stopped
             state["bar"] = tqdm(total=trainer.config.epochs * per_epoch, initial=c.epoch * per_epoch + c.cycle - 1,
-                                disable=not cfg.logger.progress, unit="cycle")
+                                disable=not state["progress"], unit="cycle")
         bar = state["bar"]
         bar.update(1)
         bar.set_description(f"epoch {c.epoch + 1}/{trainer.config.epochs}")
@@ -37,7 +40,7 @@ def main(cfg: DictConfig) -> dict:
 
     try:
         history = train_from_config(cfg, cli_overrides=list(HydraConfig.get().overrides.task),
-                                    on_cycle=on_cycle, on_epoch=on_epoch)
+                                    on_start=on_start, on_cycle=on_cycle, on_epoch=on_epoch)
     finally:
         if state["bar"] is not None:
             state["bar"].close()

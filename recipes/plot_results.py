@@ -12,7 +12,9 @@ writes with ``logger.run_dir=ROOT/<task>/<method>/seed<k>``; ablation variants a
 ``<method>,<key>=<value>`` folders ``recipes/run_grid.py --vary`` writes). The figures are
 also logged to an offline wandb run in ``ROOT/figures`` (``--wandb disabled`` to skip).
 Prints the table of median success at each step budget and the area under the median curve
-to each budget (``torchrl_hcg.utils.tables.budget_table``).
+to each budget (``torchrl_hcg.utils.tables.budget_table``); ``--intervals BUDGET`` adds the
+IQM over seeds with 95 % stratified-bootstrap intervals and P(method > --reference)
+(``torchrl_hcg.utils.tables.interval_table_rows``).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ import argparse
 from pathlib import Path
 
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves, plot_metrics
-from torchrl_hcg.utils.tables import budget_table, window_table
+from torchrl_hcg.utils.tables import budget_table, interval_table_rows, window_table
 
 
 def main(argv=None) -> int:
@@ -40,6 +42,10 @@ def main(argv=None) -> int:
     ap.add_argument("--metrics", nargs="*", default=[],
                     help="also plot these logged metrics per method, e.g. hcg/entropy_p_he train/td_error")
     ap.add_argument("--metrics-out", default=None, help="metrics PNG (default: OUT with _metrics)")
+    ap.add_argument("--intervals", type=float, default=None, metavar="BUDGET",
+                    help="also print IQM and 95%% stratified-bootstrap intervals over seeds at this budget "
+                         "(success, AUC, --window mean) and P(AUC > --reference)")
+    ap.add_argument("--reference", default="her", help="the method P(AUC > reference) compares with")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"])
     args = ap.parse_args(argv)
     all_runs = {k: v for k, v in load_runs(args.root, seeds=args.seeds).items()
@@ -55,6 +61,9 @@ def main(argv=None) -> int:
             print("\n".join(window_table(runs, *args.window)))
         except ValueError as err:
             raise SystemExit(str(err)) from None
+    if args.intervals:
+        print("\n".join(interval_table_rows(runs, args.intervals, window=tuple(args.window) if args.window else None,
+                                           reference=args.reference)))
     if args.ablation:
         out = Path(args.ablation_out or Path(args.out).with_name(Path(args.out).stem + "_ablation.png"))
         try:

@@ -158,3 +158,22 @@ class TestHCGNextValue:
             hcg_next_value(torch.zeros(2), torch.zeros(2), torch.zeros(3), torch.ones(2, dtype=torch.bool), 1.0)
         with pytest.raises(TypeError, match="has_neighbours"):
             hcg_next_value(torch.zeros(2), torch.zeros(2), torch.zeros(2), torch.ones(2), 1.0)
+
+
+def test_lipschitz_violation_and_unfamiliar_by_hand():
+    from torchrl_hcg.objectives.bounds import lipschitz_violation, unfamiliar
+
+    q = torch.tensor([0.0, 0.0, 0.0])
+    q_nb = torch.tensor([[-3.0, -0.5], [-1.0, 9.0], [5.0, 5.0]])
+    dist = torch.tensor([[1.0, 0.1], [1.0, 0.0], [0.0, 0.0]])
+    mask = torch.tensor([[True, True], [True, False], [False, False]])
+    # row 0: max(3 - 2*1, 0.5 - 2*0.1) = max(1, 0.3) = 1; row 1: 1 - 2 = -1 (slot 2 invalid); row 2: none
+    viol = lipschitz_violation(q, q_nb, dist, mask, lipschitz=2.0)
+    assert viol.tolist() == [pytest.approx(1.0), -1.0, float("-inf")]
+    F = torch.tensor([1 / 3, 1.0, float("inf")])
+    n = mask.sum(-1)
+    assert unfamiliar(F, viol, n, rule="lipschitz").tolist() == [True, False, False]
+    assert unfamiliar(F, viol, n, rule="threshold", eps2=1.0).tolist() == [True, True, False]
+    assert unfamiliar(F, viol, n, rule="threshold", eps2=1.0, min_neighbours=2).tolist() == [True, False, False]
+    with pytest.raises(ValueError, match="familiarity must be one of"):
+        unfamiliar(F, viol, n, rule="eq5")

@@ -50,6 +50,7 @@ TASKS = ["FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4
 KINDS = {"her": "HERSampler", "hcg": "HCGSampler", "ebp": "EBPSampler", "cher": "CHERSampler"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("kind", list(KINDS))
 def test_every_method_runs_on_every_task_through_the_same_code(kind, task):
@@ -125,3 +126,17 @@ def test_auto_neighbour_dtype_reaches_the_loss(monkeypatch, native, expected):
         assert trainer.loss.neighbour_dtype is torch.float32
     finally:
         trainer.collector.shutdown()
+
+
+def test_balanced_state_weight_is_sqrt_of_goal_over_state_dims():
+    from torchrl_hcg.trainers import build_trainer
+
+    cfg = _cfg(replay__kind="hcg", hcg__state_weight="balanced", model__hidden=[16], trainer__cycles_per_epoch=1,
+               trainer__updates_per_cycle=1, trainer__batch_size=16, trainer__test_episodes=1)
+    trainer = build_trainer(cfg)
+    try:  # point mass: 4-d state, 2-d goal
+        assert trainer.hooks[0].index.index.state_weight == pytest.approx((2 / 4) ** 0.5)
+    finally:
+        trainer.collector.shutdown()
+    with pytest.raises(ValueError, match=r"hcg\.state_weight must be a number >= 0 or 'balanced', got 'equal'"):
+        validate_config(_cfg(hcg__state_weight="equal"))

@@ -7,6 +7,7 @@ from torchrl_hcg.trainers import build_trainer
 from torchrl_hcg.trainers.controls import write_zero_action_runs, zero_action_successes
 
 
+@pytest.mark.slow
 def test_zero_action_control_sees_the_runs_evaluation_episodes():
     # a run whose actor outputs zeros must score exactly what the control reports
     cfg = {"seed": 3, "env": {"name": "FetchPush-v4"}, "replay": {"kind": "her", "size": 5000},

@@ -118,3 +118,16 @@ def test_bad_hyperparameters():
         GoalDDPGLoss(actor, critic, gamma=1.0)
     with pytest.raises(ValueError, match="action_l2"):
         GoalDDPGLoss(actor, critic, action_l2=-1)
+
+
+def test_bf16_precision_keeps_fast_and_generic_paths_equal_and_outputs_fp32():
+    actor, critic, _ = make_goal_actor_critic(4, 2, 2, hidden=(8,))
+    loss = GoalDDPGLoss(actor, critic, matmul_dtype=torch.bfloat16)
+    td = _batch()
+    fast = loss(td.clone())
+    loss._fast = False
+    slow = loss(td.clone())
+    for k in ("loss_actor", "loss_value", "target_value", "pred_value"):
+        assert fast[k].dtype == torch.float32, k
+        assert torch.allclose(fast[k], slow[k], atol=1e-6), k
+    assert all(p.dtype == torch.float32 for p in loss.parameters())

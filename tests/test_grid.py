@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from torchrl_hcg.utils.grid import plan_grid
 from torchrl_hcg.utils.plotting import load_runs
 
@@ -28,6 +30,7 @@ def _steps(run_dir):
     return [json.loads(x)["env_steps"] for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_grid_runs_skips_finished_and_resumes(tmp_path):
     out = _grid(tmp_path, 1)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -59,6 +62,7 @@ def test_grid_runs_skips_finished_and_resumes(tmp_path):
         assert (r.run_dir / "metrics.jsonl").stat().st_mtime_ns == stamps[r.run_dir]  # untouched
 
 
+@pytest.mark.slow
 def test_grid_ablation_variants_figures_and_wandb(tmp_path):
     out = subprocess.run(
         [sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path), "--tasks", "PointMassGoal-v0",

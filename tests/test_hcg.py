@@ -32,7 +32,7 @@ class LinearCritic(nn.Module):
         return self.w * (-obs[..., :1] + a[..., :1])
 
 
-def _loss(eps2, lipschitz, use_bound=True, bound_mode="replace"):
+def _loss(eps2, lipschitz, use_bound=True, bound_mode="replace", familiarity="threshold", min_neighbours=1):
     keys = ["observation", "desired_goal", "achieved_goal"]
     actor = TensorDictModule(ZeroActor(), in_keys=keys, out_keys=["action"])
     critic = TensorDictModule(LinearCritic(), in_keys=[*keys, "action"], out_keys=["state_action_value"])
@@ -47,7 +47,8 @@ def _loss(eps2, lipschitz, use_bound=True, bound_mode="replace"):
     index.index.build(obs, dg - ag, payload)
     index.version += 1
     loss = HCGDDPGLoss(actor, critic, index, gamma=GAMMA, lipschitz=lipschitz, eps2=eps2, use_bound=use_bound,
-                       action_l2=0.0, bound_mode=bound_mode)
+                       action_l2=0.0, bound_mode=bound_mode, familiarity=familiarity,
+                       min_neighbours=min_neighbours)
     return loss
 
 
@@ -175,3 +176,37 @@ def test_auto_neighbour_dtype_without_the_cpu_checks(monkeypatch):
 def test_unknown_neighbour_dtype_names_the_value():
     with pytest.raises(ValueError, match=r"neighbour_dtype='fp16' is unknown; expected one of \['auto'"):
         resolve_neighbour_dtype("fp16")
+
+
+def test_lipschitz_familiarity_flags_only_a_broken_eq5():
+    # next state s=2, g~=0, Q'(s, pi) = -2; neighbours P1 (d 0.5, Q'(P1, pi) = -2.5) and
+    # P2 (d 0.7, Q'(P2, pi) = -1.5): |dQ| = 0.5 and 0.5.
+    # L = 2: allowed 2*0.5 = 1.0 and 2*0.7 = 1.4 -> Eq. 5 holds: familiar, usual target -2.8,
+    # although the threshold rule with eps2 = 3 (F = 2 <= 3) calls it unfamiliar (test above: -3.25)
+    target, info = _loss(eps2=3.0, lipschitz=2.0, familiarity="lipschitz").value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-2.8])
+    assert info["hcg/replaced_fraction"].item() == 0.0 and info["hcg/unfamiliar_fraction"].item() == 0.0
+    # L = 0.5: allowed 0.25 and 0.35 < 0.5 -> broken: the bound max(-1.5 - 0.25, -2.5 - 0.35) = -1.75
+    target, info = _loss(eps2=3.0, lipschitz=0.5, familiarity="lipschitz").value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-1 + GAMMA * -1.75])
+    assert info["hcg/replaced_fraction"].item() == 1.0
+
+
+def test_min_neighbours_keeps_the_usual_target_with_too_few():
+    # s=2 has 2 neighbours (P1, P2): with min_neighbours=3 the bound does not apply
+    target, info = _loss(eps2=3.0, lipschitz=2.0, min_neighbours=3).value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-2.8])
+    assert info["hcg/replaced_fraction"].item() == 0.0
+    target, _ = _loss(eps2=3.0, lipschitz=2.0, min_neighbours=2).value_target(_batch([2.0]))
+    assert target.tolist() == pytest.approx([-3.25])
+    # validity needs as many: the query with 2 neighbours is valid at 2, not at 3
+    for k, valid in ((2, True), (3, False)):
+        loss = _loss(eps2=0.0, lipschitz=2.0, min_neighbours=k)
+        assert loss.validity(_batch([2.0])["next"]).tolist() == [valid]
+
+
+def test_bad_familiarity_settings():
+    with pytest.raises(ValueError, match="familiarity must be one of"):
+        _loss(eps2=1.0, lipschitz=1.0, familiarity="lipshitz")
+    with pytest.raises(ValueError, match="min_neighbours must be an integer >= 1, got 0"):
+        _loss(eps2=1.0, lipschitz=1.0, min_neighbours=0)

@@ -1,4 +1,5 @@
 """tests for torchrl_hcg.trainers.hcg (HCGHook) and the hcg replay kind, including learning"""
+import pytest
 import torch
 
 from torchrl_hcg.data import HCGSampler, HERSampler
@@ -22,6 +23,7 @@ def _cfg(hcg=None, **trainer):
     }
 
 
+@pytest.mark.slow
 def test_hcg_learns_point_mass_and_reports_diagnostics():
     trainer = build_trainer(_cfg())
     history = trainer.train()

@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 from helpers import coded_episodes, l2_reward
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -148,3 +149,210 @@ def test_fast_component_densities_match_torch_distributions():
     torch.testing.assert_close(sampler.log_weights(x), sampler.curriculum.log_prob(x), atol=1e-4, rtol=1e-4)
     comp = sampler.curriculum.distribution.component_distribution.log_prob(x.unsqueeze(-2))
     torch.testing.assert_close(sampler._component_log_probs(x), comp, atol=1e-4, rtol=1e-4)
+
+
+# ---------------------------------------------------------------------- candidate_pool="pool" (issue 22)
+F, S = 8, 8  # future and stored candidates per row
+
+
+def _pool_episodes(n, T_=10):
+    """Coded episodes (ag_{t+1} = (e, t + 1)) whose desired goal (-100 - e, -t) names its transition."""
+    eps = coded_episodes(range(n), T_)
+    e = torch.arange(n, dtype=torch.float32)[:, None].expand(n, T_)
+    t = torch.arange(T_, dtype=torch.float32).expand(n, T_)
+    goal = torch.stack([-100.0 - e, -t], -1)
+    eps["desired_goal"] = goal
+    eps["next", "desired_goal"] = goal.clone()
+    return eps
+
+
+def _pool_setup(pool="pool", h=0.5, seed=0, n=6, T_=10, episodes=None):
+    index = ReplayNeighbourIndex(GoalNormalizer(2, 2), NeighbourIndex(num_clusters=2, radius=10.0, seed=0),
+                                 hindsight_fraction=h, goal_space="absolute",
+                                 generator=torch.Generator().manual_seed(0))
+    sampler = HCGSampler(index, replay_k=4, num_candidates=F, candidate_pool=pool, pool_candidates=S,
+                         curriculum=ClusterSkewedGMM(alpha=-1.0))
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(n * T_, ndim=2), sampler=sampler,
+        transform=Compose(HERRelabel(l2_reward(0.05), sampler=sampler), RelativeGoal()),
+        batch_size=64, dim_extend=0, generator=torch.Generator().manual_seed(seed),
+    )
+    rb.extend(_pool_episodes(n, T_) if episodes is None else episodes)
+    index.rebuild(rb)
+    return rb, sampler, index
+
+
+def _two_gaussians(sampler, p_skewed=(0.9, 0.1), p_he=(0.5, 0.5)):
+    """A hand-set 2-component curriculum: N((0, 0), I) and N((100, 100), I)."""
+    sampler.curriculum.load_state_dict({
+        "num_updates": torch.tensor(1), "p_ve": torch.tensor(p_skewed), "p_he": torch.tensor(p_he),
+        "cluster_weights": torch.tensor(p_skewed), "loc": torch.tensor([[0.0, 0.0], [100.0, 100.0]]),
+        "covariance_matrix": torch.eye(2).expand(2, 2, 2).clone(), "cluster_counts": torch.tensor([9, 1]),
+    })
+
+
+def test_pool_candidates_are_the_original_future_and_stored_goals():
+    rb, sampler, index = _pool_setup()
+    _fit(sampler, index)
+    n, T_ = 6, 10
+    ep, t = torch.tensor([0, 3]), torch.tensor([2, 9])
+    state = rb._rng.get_state()
+    cand = sampler.pool_candidate_goals(rb.storage, ep, t, n, T_)
+    assert cand.shape == (2, 1 + F + S, 2)
+    # column 0: the original goal (-100 - e, -t)
+    assert cand[:, 0].tolist() == [[-100.0, -2.0], [-103.0, -9.0]]
+    # at t = T - 1 the only future achieved goal is ag_T = (3, 10)
+    assert cand[1, 1 : 1 + F].tolist() == [[3.0, 10.0]] * F
+    # replay the documented draws: F offsets per row, then S episodes and S times per row
+    g = torch.Generator()
+    g.set_state(state)
+    u = torch.rand(2 * F, generator=g)
+    high = T_ - t.repeat_interleave(F)
+    tp = t.repeat_interleave(F) + (u * high).long().clamp_max(high - 1)
+    future = torch.stack([ep.repeat_interleave(F).float(), tp.float() + 1], -1).view(2, F, 2)
+    assert torch.equal(cand[:, 1 : 1 + F], future)
+    assert bool((cand[0, 1 : 1 + F, 1] >= 3).all())  # ag_{t'+1}, t' >= t = 2
+    es = (torch.rand(2 * S, generator=g) * n).long().view(2, S).float()
+    ts = (torch.rand(2 * S, generator=g) * T_).long().view(2, S).float()
+    half = S // 2  # hindsight_fraction 0.5: 4 desired goals, then 4 post-step achieved goals
+    desired = torch.stack([-100.0 - es[:, :half], -ts[:, :half]], -1)
+    achieved = torch.stack([es[:, half:], ts[:, half:] + 1], -1)
+    assert torch.equal(cand[:, 1 + F :], torch.cat([desired, achieved], 1))
+    assert sampler.pool_sources().tolist() == [0] + [1] * F + [2] * half + [3] * half
+
+
+def test_pool_sir_keeps_each_candidate_with_its_hand_computed_weight():
+    n, T_ = 8, 10
+    eps = _pool_episodes(n, T_)
+    eps["desired_goal"] = torch.zeros(n, T_, 2)  # every desired goal at component 0
+    eps["next", "desired_goal"] = torch.zeros(n, T_, 2)
+    eps["next", "achieved_goal"] = torch.full((n, T_, 2), 100.0)  # every achieved goal at component 1
+    rb, sampler, index = _pool_setup(n=n, T_=T_, episodes=eps)
+    _two_gaussians(sampler)
+    # log p_{i+1} - log q with q = sum_k p_he N_k: log(0.9 / 0.5) at (0, 0), log(0.1 / 0.5) at (100, 100)
+    w = sampler.log_weights(torch.tensor([[0.0, 0.0], [100.0, 100.0]])).exp()
+    torch.testing.assert_close(w, torch.tensor([1.8, 0.2]))
+    sampler._rng = torch.Generator().manual_seed(1)
+    B = 20_000
+    (ep, t), info = sampler.sample(rb.storage, B)
+    goals, mask = info["her_goal"], info["her_mask"]
+    # kept: the original or one of the 4 stored desired goals (weight 1.8 each), or one of the
+    # 8 future and 4 stored achieved goals (0.2 each): P(relabelled) = 2.4 / (9 + 2.4)
+    expected = 0.2 * (F + S // 2) / (1.8 * (1 + S // 2) + 0.2 * (F + S // 2))
+    assert abs(mask.float().mean().item() - expected) < 0.015
+    original = rb.storage._storage["desired_goal"][ep, t]
+    assert torch.equal(mask, (goals != original).any(-1))
+    shares = sampler.source_fractions
+    assert abs(shares["original"] - 1.8 / 11.4) < 0.015
+    assert abs(shares["stored_desired"] - 4 * 1.8 / 11.4) < 0.015
+    assert abs(shares["future"] - 8 * 0.2 / 11.4) < 0.015
+    assert abs(sum(shares.values()) - 1) < 1e-9
+
+
+def test_pool_mask_is_chosen_not_original_and_rewards_are_recomputed():
+    rb, sampler, index = _pool_setup()
+    _fit(sampler, index)
+    sampler._rng = torch.Generator().manual_seed(2)
+    (ep, t), info = sampler.sample(rb.storage, 512)
+    original = rb.storage._storage["desired_goal"][ep, t]
+    assert torch.equal(info["her_mask"], (info["her_goal"] != original).any(-1))
+    assert bool((info["her_goal"][~info["her_mask"]] == original[~info["her_mask"]]).all())
+    # through the buffer: HERRelabel writes the kept goal and recomputes every reward from ag_{t+1}
+    b = rb.sample()
+    assert torch.equal(b["desired_goal"], b["her_goal"])
+    assert torch.equal(b["next", "reward"], l2_reward(0.05)(b["next", "achieved_goal"], b["desired_goal"]))
+    # every original goal in this buffer differs from every achieved goal: a kept goal with the
+    # mask unset is the row's original one
+    assert bool((b["desired_goal"][~b["her_mask"]][:, 0] <= -100).all())
+
+
+def test_pool_p_he_counts_every_row_under_its_drawn_goal():
+    from tensordict import TensorDict
+
+    for fitted in (False, True):
+        rb, sampler, index = _pool_setup()
+        if fitted:
+            _fit(sampler, index)
+        sampler._rng = torch.Generator().manual_seed(3)
+        (ep, t), info = sampler.sample(rb.storage, 300)
+        counts = sampler.hindsight_counts
+        assert int(counts.sum()) == 300  # every row, not only the relabelled ones
+        st = rb.storage._storage
+        drawn = torch.where(info["her_mask"].unsqueeze(-1), info["her_goal"], st["desired_goal"][ep, t])
+        td = TensorDict({"observation": st["observation"][ep, t], "achieved_goal": st["achieved_goal"][ep, t],
+                         "desired_goal": drawn}, [300])
+        assert torch.equal(counts, torch.bincount(index.assign(td), minlength=2))
+    # "future" counts the relabelled rows only
+    rb, sampler, index = _pool_setup(pool="future")
+    sampler._rng = torch.Generator().manual_seed(3)
+    _, info = sampler.sample(rb.storage, 300)
+    assert int(sampler.hindsight_counts.sum()) == int(info["her_mask"].sum()) < 300
+
+
+def test_pool_before_the_first_fit_is_her_future_bit_for_bit():
+    from torchrl_hcg.data import HERSampler
+
+    rb, sampler, _ = _pool_setup()
+    her = HERSampler("future", replay_k=4)
+    for s in (sampler, her):
+        s._rng = torch.Generator().manual_seed(7)
+    for _ in range(3):
+        (ep1, t1), i1 = sampler.sample(rb.storage, 256)
+        (ep2, t2), i2 = her.sample(rb.storage, 256)
+        assert torch.equal(ep1, ep2) and torch.equal(t1, t2)
+        assert torch.equal(i1["her_goal"], i2["her_goal"]) and torch.equal(i1["her_mask"], i2["her_mask"])
+    # use_curriculum=False stays HER after a fit, too
+    _fit(sampler, rb.sampler.index)
+    sampler.use_curriculum = False
+    (ep1, _), i1 = sampler.sample(rb.storage, 256)
+    (ep2, _), i2 = her.sample(rb.storage, 256)
+    assert torch.equal(ep1, ep2) and torch.equal(i1["her_goal"], i2["her_goal"])
+
+
+def test_pool_logs_entropies_and_sources_and_checkpoints(tmp_path):
+    rb, sampler, index = _pool_setup(seed=4)
+    rb.sample()
+    _fit(sampler, index)
+    rb.sample()
+    stats = _fit(sampler, index)
+    for key in ("entropy_p_he", "entropy_p_ve", "entropy_p_skewed"):
+        assert 0 <= stats[f"hcg/{key}"] <= math.log(2) + 1e-6
+    fractions = [stats[f"hcg/pool_{name}_fraction"] for name in ("original", "future", "stored_desired",
+                                                                  "stored_achieved")]
+    assert abs(sum(fractions) - 1) < 1e-9
+    assert sampler.source_fractions == {}  # reset by the update
+    rb.sample()
+    sampler.dumps(tmp_path)
+    _, restored, _ = _pool_setup(seed=4)
+    restored.loads(tmp_path)
+    assert restored.source_fractions == sampler.source_fractions
+    assert torch.equal(restored.hindsight_counts, sampler.hindsight_counts)
+    _, other, _ = _pool_setup(pool="future")
+    with pytest.raises(ValueError, match="candidate_pool 'pool'"):
+        other.loads(tmp_path)
+
+
+def test_pool_arguments_are_checked():
+    index = ReplayNeighbourIndex(GoalNormalizer(2, 2), NeighbourIndex(num_clusters=2))
+    with pytest.raises(ValueError, match="candidate_pool must be one of"):
+        HCGSampler(index, candidate_pool="buffer")
+    with pytest.raises(ValueError, match="pool_candidates must be an int >= 0"):
+        HCGSampler(index, candidate_pool="pool", pool_candidates=-1)
+
+
+def test_builder_wires_and_checks_candidate_pool():
+    from torchrl_hcg.trainers import build_trainer
+    from torchrl_hcg.trainers.builder import validate_config
+
+    cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "hcg", "size": 1000}, "model": {"hidden": [8]},
+           "hcg": {"candidate_pool": "pool", "pool_candidates": 3}}
+    trainer = build_trainer(cfg)
+    try:
+        sampler = trainer.replay_buffer.sampler
+        assert sampler.candidate_pool == "pool" and sampler.pool_candidates == 3
+    finally:
+        trainer.collector.shutdown()
+    with pytest.raises(ValueError, match=r"candidate_pool='buffer' is unknown; expected one of \['future', 'pool'\]"):
+        validate_config({**cfg, "hcg": {"candidate_pool": "buffer"}})
+    with pytest.raises(ValueError, match=r"hcg\.pool_candidates=-2"):
+        validate_config({**cfg, "hcg": {"pool_candidates": -2}})

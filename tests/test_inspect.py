@@ -96,6 +96,7 @@ def test_inspect_refuses_a_her_run(tmp_path):
         trainer.collector.shutdown()
 
 
+@pytest.mark.slow
 def test_inspect_recipe_json(hcg_run):
     script = Path(__file__).resolve().parents[1] / "recipes" / "inspect_hcg.py"
     out = subprocess.run([sys.executable, str(script), str(hcg_run), "--batches", "2", "--json"],
@@ -143,6 +144,7 @@ def test_batch_composition_of_cher_under_a_large_lambda(cher_run):
     assert late["met_before"] > early["met_before"] and late["relabelled"] >= early["relabelled"]
 
 
+@pytest.mark.slow
 def test_inspect_replay_recipe(cher_run, hcg_run):
     script = Path(__file__).resolve().parents[1] / "recipes" / "inspect_replay.py"
     out = subprocess.run([sys.executable, str(script), str(cher_run), str(hcg_run), "--batches", "2",

@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from torchrl_hcg.utils.plotting import curve_stats, load_runs, plot_curves, plot_success
 
 
@@ -27,6 +29,7 @@ def test_curves_median_std_and_png(tmp_path):
     assert single.exists()
 
 
+@pytest.mark.slow
 def test_plot_results_script_figure3_and_table(tmp_path):
     import subprocess
     import sys
@@ -114,6 +117,7 @@ def test_panel_draws_only_methods_with_the_key():
     plt.close(fig)
 
 
+@pytest.mark.slow
 def test_plot_results_script_metrics_and_window(tmp_path):
     import subprocess
     import sys

@@ -31,6 +31,7 @@ def _rows(run_dir):
     return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_recipe_smoke_and_resume(tmp_path):
     run_dir = tmp_path / "run"
     out = _run([*TINY, "trainer.epochs=1", f"logger.run_dir={run_dir}"], cwd=tmp_path)
@@ -42,11 +43,24 @@ def test_recipe_smoke_and_resume(tmp_path):
     assert [r["env_steps"] for r in rows] == [200]
     assert "eval/success_rate" in (run_dir / "metrics.csv").read_text().splitlines()[0]
 
+    # a fresh run into the folder would erase it: refused, nothing touched
+    before = (run_dir / "metrics.jsonl").read_bytes()
+    out = _run([*TINY, "trainer.epochs=1", f"logger.run_dir={run_dir}"], cwd=tmp_path)
+    assert out.returncode != 0 and "already holds a run" in out.stderr
+    assert (run_dir / "metrics.jsonl").read_bytes() == before
+
     out = _run([f"resume={run_dir}", "trainer.epochs=2"], cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
     rows = _rows(run_dir)
     assert [r["env_steps"] for r in rows] == [200, 400]
     assert [r["grad_steps"] for r in rows] == [6, 12]
+    # the resumed run logs into its own folder, not into one named after the default env
+    assert not (tmp_path / "runs").exists()
+    assert "resumed from" in (run_dir / "ddpg_hcg.log").read_text()
+    # a resume that would change the run is refused before anything is written
+    out = _run([f"resume={run_dir}", "env.name=PointMassGoal-v0", "trainer.epochs=3"], cwd=tmp_path)
+    assert out.returncode != 0 and "env.name: PointMassGoal-v0 (the run has FetchReach-v4)" in out.stderr
+    assert [r["env_steps"] for r in _rows(run_dir)] == [200, 400]
 
 
 @pytest.mark.parametrize(
@@ -54,12 +68,14 @@ def test_recipe_smoke_and_resume(tmp_path):
     [("replay.kind=nope", "replay.kind='nope' is unknown"),
      ("trainer.batch_size=0", "trainer.batch_size must be a positive")],
 )
+@pytest.mark.slow  # a hydra subprocess per case; test_builder checks the same fields in-process
 def test_recipe_rejects_bad_config(tmp_path, arg, pattern):
     out = _run([*TINY, arg, f"logger.run_dir={tmp_path / 'x'}"], cwd=tmp_path)
     assert out.returncode != 0
     assert pattern in out.stderr
 
 
+@pytest.mark.slow
 def test_multirun_with_resume_auto_is_a_resumable_grid(tmp_path):
     """The local path of the multi-machine grid: hydra multirun (basic launcher) with
     resume=auto; launching the same sweep again continues every run from its checkpoint."""

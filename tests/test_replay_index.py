@@ -1,3 +1,4 @@
+import pytest
 import torch
 from helpers import coded_episodes
 
@@ -55,3 +56,77 @@ def test_absolute_goal_space():
     idx.rebuild(rb)
     p = idx.index.payload
     assert torch.equal(p["goal_feature"], p["desired_goal"])
+
+
+# ---------------------------------------------------------------------- max_points=None: the whole buffer (issue 22)
+def _flat(p):
+    """The stored transition (e * T + t) of each indexed point, from its coded observation (e, t)."""
+    return (p["observation"][:, 0] * T + p["observation"][:, 1]).long()
+
+
+@pytest.mark.parametrize("h, n_her, n_orig", [(0.5, 60, 60), (0.75, 180, 60), (0.6, 90, 60), (1.0, 60, 0),
+                                              (0.0, 0, 60)])
+def test_whole_buffer_indexes_every_transition_and_its_hindsight_share(h, n_her, n_orig):
+    rb = make_episode_buffer(capacity=20 * T, horizon=T)
+    rb.extend(coded_episodes(range(6), T))  # N = 60 stored transitions
+    idx = _index(max_points=None, hindsight_fraction=h)
+    idx.rebuild(rb)
+    assert idx.num_points == n_her + n_orig  # N / (1 - h), or N at h = 1
+    assert int(idx.is_hindsight.sum()) == n_her
+    p = idx.index.payload
+    flat = _flat(p)
+    her, orig = flat[:n_her], flat[n_her:]
+    # every transition exactly once under its original goal
+    assert torch.equal(orig.sort().values, torch.arange(60)) if n_orig else orig.numel() == 0
+    assert bool((p["desired_goal"][n_her:] == -100).all())
+    # hindsight copies: each transition floor(n_her / N) times, the rest at most once more
+    counts = torch.bincount(her, minlength=60)
+    assert int(counts.min()) == n_her // 60 and int(counts.max()) <= n_her // 60 + (n_her % 60 > 0)
+    # hindsight goals: a future post-step achieved goal of the same episode
+    g = p["desired_goal"][:n_her]
+    assert torch.equal(g[:, 0], p["observation"][:n_her, 0])
+    assert bool((g[:, 1] >= p["observation"][:n_her, 1] + 1).all())
+
+
+def test_whole_buffer_spellings_and_checks():
+    assert _index(max_points="all").max_points is None
+    assert _index(max_points=None).max_points is None
+    for bad in (0, -5, 2.5, "everything", True):
+        with pytest.raises(ValueError, match="max_points must be a positive int, None or 'all'"):
+            _index(max_points=bad)
+
+
+def test_whole_buffer_switches_to_ivf_above_flat_max_size():
+    rb = make_episode_buffer(capacity=40 * T, horizon=T)
+    rb.extend(coded_episodes(range(30), T))
+    idx = ReplayNeighbourIndex(GoalNormalizer(2, 2), NeighbourIndex(num_clusters=4, radius=100.0, flat_max_size=100),
+                               max_points=None, generator=torch.Generator().manual_seed(0))
+    idx.rebuild(rb)
+    assert idx.num_points == 600 and idx.index.index_type == "ivf"
+    q = idx.query(coded_episodes([3], T)[0])
+    assert bool(q["mask"].any(-1).all())
+
+
+def test_builder_wires_and_checks_max_index_points():
+    from omegaconf import OmegaConf
+
+    from torchrl_hcg.trainers import build_trainer
+    from torchrl_hcg.trainers.builder import validate_config
+
+    base = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "hcg", "size": 1000}, "model": {"hidden": [8]}}
+    for value, expected in ((None, None), ("all", None), (500, 500)):
+        cfg = OmegaConf.create({**base, "hcg": {"max_index_points": value}})
+        validate_config(cfg)
+        trainer = build_trainer(cfg)
+        try:
+            assert trainer.replay_buffer.sampler.index.max_points == expected
+        finally:
+            trainer.collector.shutdown()
+    trainer = build_trainer(base)  # unset: the default cap
+    try:
+        assert trainer.replay_buffer.sampler.index.max_points == 100_000
+    finally:
+        trainer.collector.shutdown()
+    with pytest.raises(ValueError, match=r"hcg\.max_index_points='most' is not allowed; expected a positive "
+                                         r"integer, null or 'all'"):
+        validate_config({**base, "hcg": {"max_index_points": "most"}})

@@ -15,17 +15,25 @@ def _cfg(*overrides):
         return compose("ddpg_hcg", overrides=list(overrides))
 
 
-def test_fresh_run_saves_resolved_config(tmp_path):
+def _fake_run(run_dir, cfg):
+    """A run folder with its config and an (empty) committed checkpoint generation."""
+    from torchrl_hcg.trainers.checkpoint import CheckpointDir
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+    CheckpointDir(run_dir).save(lambda gen: (gen / "x").write_text("x"), {"epoch": 1})
+
+
+def test_fresh_run_resolves_without_writing(tmp_path):
     cfg, run_dir = resolve_run(_cfg(f"logger.run_dir={tmp_path}/a", "seed=4"))
-    assert run_dir == tmp_path / "a" and cfg.resume is None
-    assert OmegaConf.load(run_dir / "config.yaml").seed == 4
+    assert run_dir == tmp_path / "a" and cfg.resume is None and cfg.seed == 4
+    assert not run_dir.exists()  # config.yaml is written by train_from_config, after the lock
 
 
 def test_resume_auto_starts_then_continues(tmp_path):
     cfg, run_dir = resolve_run(_cfg(f"logger.run_dir={tmp_path}/a", "resume=auto", "trainer.epochs=3"))
     assert cfg.resume is None  # nothing to continue: a fresh run
-    (run_dir / "checkpoint").mkdir()
-    (run_dir / "checkpoint" / "trainer.pt").write_bytes(b"")
+    _fake_run(run_dir, cfg)
     # the saved config wins, except what this command line sets (trainer.epochs)
     overrides = [f"logger.run_dir={tmp_path}/a", "resume=auto", "trainer.epochs=5"]
     cfg, again = resolve_run(_cfg(*overrides, "seed=9"), cli_overrides=overrides)
@@ -53,7 +61,7 @@ def test_load_run_restores_an_hcg_run_with_its_index(tmp_path):
     trained = build_trainer(cfg, run_dir=tmp_path)
     trained.train()
     trained.collector.shutdown()
-    saved = torch.load(tmp_path / "checkpoint" / "trainer.pt", weights_only=False)
+    saved = torch.load(tmp_path / "checkpoint" / "trainer.pt", weights_only=True)  # plain data
 
     trainer = load_run(tmp_path / "checkpoint")  # the run folder or its checkpoint/
     try:

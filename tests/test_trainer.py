@@ -23,6 +23,7 @@ def _cfg(**trainer):
     }
 
 
+@pytest.mark.slow
 def test_ddpg_her_learns_point_mass():
     trainer = build_trainer(_cfg())
     history = trainer.train()
@@ -89,7 +90,7 @@ def _first_goals(trainer, rows):
     return trainer.replay_buffer.storage._storage["desired_goal"][rows, 0]
 
 
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])  # 2: env worker processes
 def test_resume_evaluates_the_same_episodes_and_does_not_replay_training_goals(tmp_path, workers):
     from torchrl_hcg.envs import env_rng_state
 
@@ -124,6 +125,7 @@ def test_worker_policies_receive_new_weights_every_cycle():
     assert len(calls) == 3
 
 
+@pytest.mark.slow
 def test_two_env_worker_processes():
     cfg = _cfg(epochs=1, cycles_per_epoch=2, updates_per_cycle=2, test_episodes=1)
     cfg["env"]["num_workers"] = 2

@@ -1,9 +1,14 @@
 # Default recipe config. Every default equals the baselines HER value (one worker) unless
 # marked otherwise; see docs/method.md and ../shared facts for the sources.
+defaults:
+  - _self_
+  - scale: baselines    # baselines (1 worker) | w2 (2 workers' settings) | paper (20 workers x 2 rollouts); recipes/config/scale/
+
 seed: 0
 device: cpu
 threads: 1            # torch intra-op threads of the learner process
 resume: null          # path of a run folder (or its checkpoint/) to continue; auto: logger.run_dir if it has one
+overwrite: false      # true: a fresh run may replace the run already in logger.run_dir (else refused)
 
 env:
   name: FetchReach-v4
@@ -31,6 +36,11 @@ optim:
   gamma: null         # null: 1 - 1/T (0.98 for Fetch, 0.99 for Hand)
   action_l2: 1.0
   clip_return: true   # clip targets to [-1/(1-gamma), 0]
+  # speed of the update (benchmarks/README.md); the defaults are the exact fp32 recipe
+  precision: fp32     # fp32 | bf16 (autocast matmuls, fp32 weights/targets/losses) | auto: bf16 on AMX/AVX-512-BF16 CPUs
+  fused: auto         # fused Adam: true | false | auto (= on when precision is bf16 or compile is true)
+  compile: false      # torch.compile the networks' calls and the Adam steps (measured slower on CPU)
+  sample_block: false # draw a cycle's updates_per_cycle batches in one sample call (other draw order)
 
 explore:
   noise_eps: 0.2
@@ -42,20 +52,24 @@ hcg:
   lower_bound: true       # ablation switch: false = the usual DDPG target (F still logged)
   relative_goals: true    # ablation switch: false = index/curriculum on g instead of g~ = g - g_s
   num_clusters: 64        # K, k-means clusters (Sec. 3.2)
-  state_weight: 1.0       # l of Eq. 3 (on normalised features)
+  state_weight: 1.0       # l of Eq. 3 (on normalised features); balanced: sqrt(goal_dim/obs_dim), both terms alike
   num_neighbours: 8       # n
   radius: 1.0             # eps1, neighbourhood radius of Eq. 3 (normalised units)
   lipschitz: 5.0          # L of Eqs. 5-6
   eps2: 1.0               # likelihood threshold of Eq. 6 (F <= eps2: use the bound)
   bound_mode: replace     # replace: Eq. 6 as written | max: the bound may only raise the value
+  familiarity: threshold  # unfamiliar if: threshold: F <= eps2 (Eq. 6 as written) | lipschitz: |Q - Q_i| > L d_i for a neighbour (Eq. 5 broken)
+  min_neighbours: 1       # the bound applies (and p_ve counts a point) only with at least this many neighbours
   alpha: -0.5             # skew exponent of p_he, in [-1, 0]
   rebuild_every: 50       # episodes between index / k-means rebuilds
   curriculum_every: 10    # cycles between curriculum (GMM) updates
   validity_points: 4096   # indexed experiences whose F is evaluated per curriculum update
-  max_index_points: 100000
+  max_index_points: 100000 # indexed points per rebuild; null (or all): the whole buffer, IVF above flat_max_size
   hindsight_fraction: 0.5 # share of indexed points under build-time hindsight goals
   p_ve_points: all        # all: p_ve counts every valid indexed point (paper) | hindsight: hindsight-goal points only
   num_candidates: 8       # SIR candidates per relabelled transition
+  candidate_pool: future  # future: SIR over the episode's future goals, relabelled rows only | pool: every row, original + future + stored goals (the pool p_ve counts)
+  pool_candidates: 8      # candidate_pool=pool: goals of uniformly drawn stored transitions per row
   neighbour_dtype: auto   # auto: bfloat16 on a CPU with native bf16 (AMX, AVX-512-BF16), else float32
   candidate_factor: 4     # FAISS candidates per neighbour, reranked by Eq. 3
   flat_max_size: 4096     # flat FAISS index up to this many points, IVF above
@@ -86,6 +100,8 @@ trainer:
   updates_per_cycle: 40
   batch_size: 256
   test_episodes: 10
+  eval_envs: 1          # evaluation envs stepped together (one policy call per step); test_episodes % eval_envs == 0
+  eval_seed: null       # null: eval env seeded seed+10000, its episodes run on | int: the same episodes at every evaluation, for every method and seed
   checkpoint_every: 1   # epochs; 0 disables checkpoints
 
 logger:
@@ -96,6 +112,7 @@ logger:
   progress: true
 
 hydra:
+  output_subdir: null   # no .hydra/ in the run folder: a refused command must not touch an existing run
   run:
     dir: ${logger.run_dir}
   sweep:

@@ -420,9 +420,11 @@ class EBPSampler(HERSampler):
         torch.save(self.state_dict(), path / "ebp_sampler.pt")
 
     def loads(self, path: str | Path) -> None:
+        """Restores a state written by :meth:`dumps`; the file holds tensors, numbers and
+        strings only and is read with ``weights_only=True`` (no code runs from it)."""
         path = Path(path) / "ebp_sampler.pt"
         if path.exists():
-            self.load_state_dict(torch.load(path, weights_only=False))
+            self.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
 
     def __repr__(self) -> str:
         energy = "energy_fn" if self.energy_fn is not None else f"family={self.family!r}"

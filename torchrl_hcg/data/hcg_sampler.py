@@ -7,7 +7,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict
+from tensordict import NestedKey, TensorDict
+from torchrl.data.replay_buffers.storages import Storage, TensorStorage
 
 from torchrl_hcg.data.curriculum import ClusterSkewedGMM
 from torchrl_hcg.data.her import HERSampler, _episode_shape, read_storage
@@ -15,33 +16,66 @@ from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
 
 logger = logging.getLogger(__name__)
 
+#: where the SIR candidates come from: ``"future"`` (the episode's future achieved goals, for
+#: the relabelled rows only) or ``"pool"`` (every row: its original goal, its episode's future
+#: achieved goals and goals of other stored transitions, the pool ``p_ve`` counts)
+CANDIDATE_POOLS = ("future", "pool")
+#: the sources of a ``"pool"`` candidate, in candidate order (the index of ``source_fractions``)
+POOL_SOURCES = ("original", "future", "stored_desired", "stored_achieved")
+
 
 class HCGSampler(HERSampler):
     """A drop-in replacement for :class:`~torchrl_hcg.data.HERSampler` whose hindsight goals
     follow the curriculum ``p_i`` of Eq. 8.
 
-    Transitions and the relabelling mask are drawn exactly as HER does. For each
-    relabelled transition ``(e, t)`` the sampler draws ``num_candidates`` HER-``future``
-    goals of the same episode and keeps one by sampling-importance-resampling toward
-    the GMM ``p_i`` of the candidates' goal features (relative goal ``g_c - ag_t`` by
-    default), see :meth:`log_weights`. Goals therefore never leave the episode's future
-    achieved goals, and the draw follows the curriculum, which α < 0 moves toward the
-    clusters under-represented so far. Before the first curriculum update
-    (:meth:`update_curriculum`) it is plain HER ``future``.
+    Transitions are drawn exactly as HER does. Where the candidates come from is
+    ``candidate_pool``:
 
-    The clusters of the relabelled experiences it draws are counted (``p_he`` of
-    Section 3.3); :meth:`update_curriculum` consumes them with the valid experiences.
+    * ``"future"`` (default): the relabelling mask is HER's; for each relabelled transition
+      ``(e, t)`` the sampler draws ``num_candidates`` HER-``future`` goals of the same
+      episode and keeps one by sampling-importance-resampling (SIR) toward the GMM ``p_i``
+      of the candidates' goal features (relative goal ``g_c - ag_t`` by default), see
+      :meth:`log_weights`. Goals never leave the episode's future achieved goals.
+    * ``"pool"``: for *every* transition the candidates are its original goal, ``num_candidates``
+      future achieved goals of its episode and ``pool_candidates`` goals of uniformly drawn
+      stored transitions (a share ``index.hindsight_fraction`` of them their post-step
+      achieved goal ``ag_{t'+1}``, the rest their desired goal, as the indexed set that
+      ``p_ve`` counts is split), see :meth:`pool_goals`. The same SIR keeps one; the mask is
+      set where the kept goal differs from the original one, so
+      :class:`~torchrl_hcg.data.HERRelabel` recomputes the reward from ``ag_{t+1}`` exactly.
+      The relabelled share is then the SIR's outcome, not ``replay_k``'s.
+
+    In both, the draw follows the curriculum, which α < 0 moves toward the clusters
+    under-represented so far. Before the first curriculum update (:meth:`update_curriculum`),
+    and with ``use_curriculum=False``, it is plain HER ``future`` (the same draws as
+    :class:`~torchrl_hcg.data.HERSampler` with the same generator).
+
+    The clusters of the experiences it draws are counted (``p_he`` of Section 3.3): those of
+    the relabelled rows under ``"future"``, those of every row (under the goal it carries)
+    under ``"pool"``; :meth:`update_curriculum` consumes them with the valid experiences.
 
     Args:
         index: the :class:`~torchrl_hcg.data.ReplayNeighbourIndex` (its clusters).
         replay_k: as for HER.
 
     Keyword Args:
-        num_candidates: SIR candidates per relabelled transition (1 = HER future).
+        num_candidates: future-goal SIR candidates per transition (``"future"``: 1 = HER future).
+        candidate_pool: ``"future"`` (default) or ``"pool"``, see above.
+        pool_candidates: with ``"pool"``, candidates drawn from other stored transitions per
+            transition (``>= 0``; default 8).
         curriculum: the :class:`~torchrl_hcg.data.ClusterSkewedGMM` (α lives there).
         use_curriculum: False turns the curriculum off (ablation): plain HER future goals.
         weighting: SIR weights, ``"ratio"`` (toward ``p_i``, default) or ``"density"``
             (``∝ p_i``), see :meth:`log_weights`.
+        achieved_goal_key: the stored post-step achieved goal ``ag_{t+1}`` (the candidates).
+        observation_key, state_goal_key, desired_goal_key: the stored ``s_t``, ``g_s``
+            (achieved goal of ``s_t``) and ``g``; ``None`` (default) takes the index's keys.
+        goal_key, mask_key: info keys of the hindsight goals and the relabelling mask.
+        generator: as for :class:`~torchrl_hcg.data.HERSampler`.
+
+    The index and the curriculum are kept current by :class:`~torchrl_hcg.data.HCGUpdater`
+    (``rebuild_every`` / ``curriculum_every``), or the trainer's
+    :class:`~torchrl_hcg.trainers.HCGHook` that wraps it.
 
     Examples:
         >>> import torch
@@ -76,33 +110,64 @@ class HCGSampler(HERSampler):
         curriculum: ClusterSkewedGMM | None = None,
         use_curriculum: bool = True,
         weighting: str = "ratio",
+        candidate_pool: str = "future",
+        pool_candidates: int = 8,
+        achieved_goal_key: NestedKey = ("next", "achieved_goal"),
+        observation_key: NestedKey | None = None,
+        state_goal_key: NestedKey | None = None,
+        desired_goal_key: NestedKey | None = None,
         goal_key: str = "her_goal",
         mask_key: str = "her_mask",
+        generator: torch.Generator | None = None,
     ) -> None:
-        super().__init__("future", replay_k, goal_key=goal_key, mask_key=mask_key)
+        super().__init__(
+            "future", replay_k, achieved_goal_key=achieved_goal_key,
+            desired_goal_key=desired_goal_key if desired_goal_key is not None else index.desired_goal_key,
+            goal_key=goal_key, mask_key=mask_key, generator=generator,
+        )
         if num_candidates < 1:
             raise ValueError(f"num_candidates must be >= 1, got {num_candidates}.")
         self.index = index
+        self.observation_key = observation_key if observation_key is not None else index.observation_key
+        self.state_goal_key = state_goal_key if state_goal_key is not None else index.state_goal_key
         self.num_candidates = int(num_candidates)
         self.curriculum = curriculum if curriculum is not None else ClusterSkewedGMM()
         self.use_curriculum = use_curriculum
         if weighting not in ("ratio", "density"):
             raise ValueError(f"weighting must be 'ratio' or 'density', got {weighting!r}.")
         self.weighting = weighting
+        if candidate_pool not in CANDIDATE_POOLS:
+            raise ValueError(f"candidate_pool must be one of {CANDIDATE_POOLS}, got {candidate_pool!r}.")
+        if not isinstance(pool_candidates, int) or isinstance(pool_candidates, bool) or pool_candidates < 0:
+            raise ValueError(f"pool_candidates must be an int >= 0, got {pool_candidates!r}.")
+        self.candidate_pool = candidate_pool
+        self.pool_candidates = int(pool_candidates)
         self._he_counts: torch.Tensor | None = None
+        self._source_counts = torch.zeros(len(POOL_SOURCES), dtype=torch.long)
         self._last_stats: dict[str, float] = {}
 
     # ------------------------------------------------------------------ drawing
-    def sample(self, storage, batch_size):
+    def sample(self, storage: Storage, batch_size: int) -> tuple[tuple[torch.Tensor, torch.Tensor], dict]:
         num_episodes, horizon = _episode_shape(storage)
         ep, t = self.draw_transitions(num_episodes, horizon, batch_size)
-        mask = self.draw_mask(batch_size)
-        goals = super().hindsight_goals(storage, ep, t, num_episodes, horizon)
-        sel = mask.nonzero().squeeze(-1)
-        if sel.numel():
-            if self.use_curriculum and self.curriculum.is_fitted:
-                goals[sel] = self.curriculum_goals(storage, ep[sel], t[sel], horizon)
-            self._count_hindsight(storage, ep[sel], t[sel], goals[sel])
+        curriculum = self.use_curriculum and self.curriculum.is_fitted
+        if self.candidate_pool == "pool" and curriculum:
+            goals, mask, source = self.pool_goals(storage, ep, t, num_episodes, horizon)
+            self._source_counts += torch.bincount(source, minlength=len(POOL_SOURCES))
+            self._count_hindsight(storage, ep, t, goals)
+        else:
+            mask = self.draw_mask(batch_size)
+            goals = super().hindsight_goals(storage, ep, t, num_episodes, horizon)
+            if self.candidate_pool == "pool":
+                # HER future until the first fit; p_he counts every row under the goal it carries
+                original = read_storage(storage, self.desired_goal_key, (ep, t))
+                self._count_hindsight(storage, ep, t, torch.where(mask.unsqueeze(-1), goals, original))
+            else:
+                sel = mask.nonzero().squeeze(-1)
+                if sel.numel():
+                    if curriculum:
+                        goals[sel] = self.curriculum_goals(storage, ep[sel], t[sel], horizon)
+                    self._count_hindsight(storage, ep[sel], t[sel], goals[sel])
         info = {self.goal_key: goals, self.mask_key: mask}
         self.last_draw = dict(info)
         return (ep, t), info
@@ -114,12 +179,77 @@ class HCGSampler(HERSampler):
         t_c = t.repeat_interleave(C)
         offset = self._randint(horizon - t_c, B * C)
         cand = read_storage(storage, self.achieved_goal_key, (ep_c, t_c + offset)).view(B, C, -1)
-        ag = read_storage(storage, "achieved_goal", (ep, t))
+        ag = read_storage(storage, self.state_goal_key, (ep, t))
         feat = self.index.goal_feature(cand, ag.unsqueeze(1).expand_as(cand))
         logw = self.log_weights(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
         weights = torch.softmax(logw.double(), -1).float()
         choice = torch.multinomial(weights, 1, generator=self._generator()).squeeze(-1)
         return cand[torch.arange(B), choice]
+
+    def pool_candidate_goals(
+        self, storage: TensorStorage, ep: torch.Tensor, t: torch.Tensor, num_episodes: int, horizon: int
+    ) -> torch.Tensor:
+        """The ``"pool"`` candidates ``[B, 1 + F + S, G]`` of transitions ``(ep, t)``, in this order:
+
+        * column 0: the transition's original desired goal;
+        * the next ``F = num_candidates``: post-step achieved goals ``ag_{t'+1}`` of the same
+          episode, ``t'`` uniform in ``[t, T-1]`` (HER ``future``);
+        * the last ``S = pool_candidates``: goals of uniformly drawn stored transitions
+          ``(e', t')``, the first ``S - S_h`` their desired goal, the last
+          ``S_h = round(S * index.hindsight_fraction)`` their post-step achieved goal.
+
+        Draws, with the sampler's generator: the ``B*F`` future offsets, then the ``B*S``
+        episodes and the ``B*S`` times of the stored transitions (row-major ``[B, S]``).
+        """
+        B, F, S = ep.shape[0], self.num_candidates, self.pool_candidates
+        original = read_storage(storage, self.desired_goal_key, (ep, t))
+        ep_f, t_f = ep.repeat_interleave(F), t.repeat_interleave(F)
+        offset = self._randint(horizon - t_f, B * F)
+        future = read_storage(storage, self.achieved_goal_key, (ep_f, t_f + offset)).view(B, F, -1)
+        ep_s = self._randint(num_episodes, B * S).view(B, S)
+        t_s = self._randint(horizon, B * S).view(B, S)
+        s_h = int(round(S * self.index.hindsight_fraction))
+        cut = S - s_h
+        desired = read_storage(storage, self.desired_goal_key, (ep_s[:, :cut].reshape(-1), t_s[:, :cut].reshape(-1)))
+        achieved = read_storage(storage, self.achieved_goal_key, (ep_s[:, cut:].reshape(-1), t_s[:, cut:].reshape(-1)))
+        gdim = original.shape[-1]
+        return torch.cat(
+            [original.unsqueeze(1), future, desired.view(B, cut, gdim), achieved.view(B, s_h, gdim)], dim=1
+        )
+
+    def pool_sources(self) -> torch.Tensor:
+        """``LongTensor[1 + F + S]``: the :data:`POOL_SOURCES` index of each ``"pool"`` candidate column."""
+        s_h = int(round(self.pool_candidates * self.index.hindsight_fraction))
+        return torch.tensor(
+            [0] + [1] * self.num_candidates + [2] * (self.pool_candidates - s_h) + [3] * s_h, dtype=torch.long
+        )
+
+    def pool_goals(
+        self, storage: TensorStorage, ep: torch.Tensor, t: torch.Tensor, num_episodes: int, horizon: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """SIR over the ``"pool"`` candidates (:meth:`pool_candidate_goals`) of every transition,
+        weighted by :meth:`log_weights` of their goal features relative to the transition's
+        own ``g_s``. Returns the kept goals ``[B, G]``, the mask ``kept != original`` ``[B]``
+        and the :data:`POOL_SOURCES` index of each kept candidate ``[B]``."""
+        cand = self.pool_candidate_goals(storage, ep, t, num_episodes, horizon)
+        B, C = cand.shape[:2]
+        ag = read_storage(storage, self.state_goal_key, (ep, t))
+        feat = self.index.goal_feature(cand, ag.unsqueeze(1).expand_as(cand))
+        logw = self.log_weights(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
+        weights = torch.softmax(logw.double(), -1).float()
+        choice = torch.multinomial(weights, 1, generator=self._generator()).squeeze(-1)
+        goals = cand[torch.arange(B), choice]
+        mask = (goals != cand[:, 0]).any(-1)
+        return goals, mask, self.pool_sources()[choice]
+
+    @property
+    def source_fractions(self) -> dict[str, float]:
+        """With ``"pool"``: the share of each :data:`POOL_SOURCES` among the goals kept since the
+        last curriculum update (empty before any pool draw)."""
+        n = int(self._source_counts.sum())
+        if n == 0:
+            return {}
+        return {name: float(c) / n for name, c in zip(POOL_SOURCES, self._source_counts.tolist())}
 
     def _component_log_probs(self, x: torch.Tensor) -> torch.Tensor:
         """``log N_k(x)`` for every component, ``[N, K]``: Mahalanobis terms from cached
@@ -155,14 +285,16 @@ class HCGSampler(HERSampler):
         return log_target - log_prop
 
     def _count_hindsight(self, storage, ep, t, goals) -> None:
-        """Accumulates the cluster histogram of the hindsight experiences drawn (p_he)."""
+        """Accumulates the cluster histogram of the experiences drawn (p_he): the relabelled
+        rows' under ``"future"``, every row's under ``"pool"``."""
         if self.index.is_empty:
             return
+        index = self.index
         td = TensorDict(
             {
-                "observation": read_storage(storage, "observation", (ep, t)),
-                "achieved_goal": read_storage(storage, "achieved_goal", (ep, t)),
-                "desired_goal": goals,
+                index.observation_key: read_storage(storage, self.observation_key, (ep, t)),
+                index.state_goal_key: read_storage(storage, self.state_goal_key, (ep, t)),
+                index.desired_goal_key: goals,
             },
             [ep.shape[0]],
         )
@@ -193,7 +325,12 @@ class HCGSampler(HERSampler):
     # ------------------------------------------------------------------ curriculum
     def update_curriculum(self, valid_goal_features: torch.Tensor, valid_clusters: torch.Tensor) -> dict[str, float]:
         """One step of Eq. 8: skew ``p_ve`` (of the valid experiences) with the ``p_he``
-        counted since the last update and refit the GMM; resets the ``p_he`` counts."""
+        counted since the last update and refit the GMM; resets the ``p_he`` counts.
+
+        Returns the curriculum's diagnostics as ``hcg/<name>`` (the entropies of ``p_he``,
+        ``p_ve`` and ``p_skewed`` among them, :meth:`ClusterSkewedGMM.diagnostics`); with
+        ``"pool"`` also ``hcg/pool_<source>_fraction``, the share of each source among the
+        goals kept since the last update (:attr:`source_fractions`)."""
         k = self.index.index.num_clusters
         if k == 0 or valid_clusters.numel() == 0:
             return {}
@@ -205,7 +342,11 @@ class HCGSampler(HERSampler):
         sampled = torch.repeat_interleave(torch.arange(k), counts)
         self.curriculum.update(valid_goal_features.to(torch.float32), valid_clusters, sampled, k)
         self._he_counts = torch.zeros(k, dtype=torch.long)
-        self._last_stats = {f"hcg/{key}": float(v) for key, v in self.curriculum.diagnostics().items()}
+        stats = {f"hcg/{key}": float(v) for key, v in self.curriculum.diagnostics().items()}
+        if self.candidate_pool == "pool":
+            stats.update({f"hcg/pool_{name}_fraction": v for name, v in self.source_fractions.items()})
+            self._source_counts.zero_()
+        self._last_stats = stats
         return self._last_stats
 
     def diagnostics(self) -> dict[str, float]:
@@ -216,6 +357,9 @@ class HCGSampler(HERSampler):
         return {
             **super().state_dict(),
             "num_candidates": self.num_candidates,
+            "candidate_pool": self.candidate_pool,
+            "pool_candidates": self.pool_candidates,
+            "source_counts": self._source_counts.clone(),
             "curriculum": self.curriculum.state_dict() if self.curriculum.is_fitted else None,
             "he_counts": self._he_counts,
             "last_stats": self._last_stats,
@@ -223,6 +367,14 @@ class HCGSampler(HERSampler):
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         super().load_state_dict(state_dict)
+        pool = state_dict.get("candidate_pool", "future")
+        if pool != self.candidate_pool:
+            raise ValueError(
+                f"Sampler state is for candidate_pool {pool!r}, this sampler uses {self.candidate_pool!r} "
+                f"(hcg.candidate_pool)."
+            )
+        if "source_counts" in state_dict:
+            self._source_counts = torch.as_tensor(state_dict["source_counts"], dtype=torch.long).clone()
         if state_dict.get("curriculum") is not None:
             self.curriculum.load_state_dict(state_dict["curriculum"])
         self._he_counts = state_dict.get("he_counts")
@@ -234,12 +386,15 @@ class HCGSampler(HERSampler):
         torch.save(self.state_dict(), path / "hcg_sampler.pt")
 
     def loads(self, path: str | Path) -> None:
+        """Restores a state written by :meth:`dumps`; the file holds tensors, numbers and
+        strings only and is read with ``weights_only=True`` (no code runs from it)."""
         path = Path(path) / "hcg_sampler.pt"
         if path.exists():
-            self.load_state_dict(torch.load(path, weights_only=False))
+            self.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
 
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(replay_k={self.replay_k}, num_candidates={self.num_candidates}, "
-            f"alpha={self.curriculum.alpha}, use_curriculum={self.use_curriculum})"
+            f"candidate_pool={self.candidate_pool!r}, alpha={self.curriculum.alpha}, "
+            f"use_curriculum={self.use_curriculum})"
         )

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -84,7 +85,10 @@ class HERSampler(Sampler):
     stock :class:`~torchrl.data.TensorDictReplayBuffer` writes them into the batch as
     ``goal_key``/``mask_key``) and are also kept as :attr:`last_draw` for the
     :class:`~torchrl_hcg.data.HERRelabel` buffer transform, which TorchRL runs before
-    ``info`` is written. All randomness uses the buffer's generator
+    ``info`` is written. :attr:`last_draw` is *per thread*: TorchRL's ``ReplayBuffer._sample``
+    runs the sampler and then the transform in the same thread, so with
+    ``TensorDictReplayBuffer(prefetch=N)`` each of the N sampling threads hands over its own
+    draw and never one of a neighbouring batch. All randomness uses the buffer's generator
     (``TensorDictReplayBuffer(generator=...)``), so a seeded buffer gives identical batches.
 
     Args:
@@ -94,6 +98,7 @@ class HERSampler(Sampler):
 
     Keyword Args:
         achieved_goal_key: the post-step achieved goal stored per transition.
+        desired_goal_key: the goal :meth:`relabel_episodes` rewrites.
         goal_key: info key of the hindsight goals.
         mask_key: info key of the relabelling mask.
         generator: the ``torch.Generator`` of every draw. ``None`` (default) uses the one a
@@ -120,6 +125,7 @@ class HERSampler(Sampler):
         replay_k: float = 4.0,
         *,
         achieved_goal_key: NestedKey = ("next", "achieved_goal"),
+        desired_goal_key: NestedKey = "desired_goal",
         goal_key: str = "her_goal",
         mask_key: str = "her_mask",
         generator: torch.Generator | None = None,
@@ -132,10 +138,41 @@ class HERSampler(Sampler):
         self.replay_k = float(replay_k)
         self.relabel_prob = 1.0 - 1.0 / (1.0 + self.replay_k)
         self.achieved_goal_key = achieved_goal_key
+        self.desired_goal_key = desired_goal_key
         self.goal_key = goal_key
         self.mask_key = mask_key
-        self.last_draw: dict[str, torch.Tensor] | None = None
+        self._draws = threading.local()  # the hand-over to HERRelabel, one slot per sampling thread
         self._rng: torch.Generator | None = generator  # the attribute TorchRL's ReplayBuffer sets
+
+    # ------------------------------------------------------------------ hand-over
+    @property
+    def last_draw(self) -> dict[str, torch.Tensor] | None:
+        """This thread's latest ``{goal_key: goals, mask_key: mask}`` not yet consumed, or ``None``.
+
+        Written by :meth:`sample`, consumed by :class:`~torchrl_hcg.data.HERRelabel` (see
+        :meth:`pop_draw`). Each thread sees only its own draws, so the hand-over is safe under
+        ``prefetch``, whose worker threads each run sampler and transform back to back.
+        """
+        return getattr(self._draws, "draw", None)
+
+    @last_draw.setter
+    def last_draw(self, draw: dict[str, torch.Tensor] | None) -> None:
+        self._draws.draw = draw
+
+    def pop_draw(self) -> dict[str, torch.Tensor] | None:
+        """Returns this thread's latest unconsumed draw (or ``None``) and forgets it."""
+        draw = self.last_draw
+        self._draws.draw = None
+        return draw
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()  # TorchRL's: a copy of __dict__ without the buffer's generator
+        state.pop("_draws", None)  # thread-local slots are neither picklable nor meaningful elsewhere
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._draws = threading.local()
 
     # ------------------------------------------------------------------ drawing
     def _generator(self) -> torch.Generator | None:
@@ -188,7 +225,7 @@ class HERSampler(Sampler):
 
     def relabel_episodes(self, episodes: TensorDictBase, num_samples: int) -> TensorDictBase:
         """Samples ``num_samples`` transitions from an in-memory episode batch ``[n, T]``
-        and returns them with hindsight goals written into ``desired_goal`` (for the
+        and returns them with hindsight goals written into ``desired_goal_key`` (for the
         normaliser statistics, as baselines updates them from relabelled new episodes).
 
         Only the goal is rewritten; rewards are not recomputed here.
@@ -201,12 +238,12 @@ class HERSampler(Sampler):
         mask = self.draw_mask(num_samples)
         out = episodes[ep, t]
         goals = episodes.get(self.achieved_goal_key)[gep, gt]
-        out.set("desired_goal", torch.where(mask.unsqueeze(-1), goals, out.get("desired_goal")))
+        out.set(self.desired_goal_key, torch.where(mask.unsqueeze(-1), goals, out.get(self.desired_goal_key)))
         return out
 
     # ------------------------------------------------------------------ state
     def _empty(self) -> None:
-        self.last_draw = None
+        self._draws = threading.local()
 
     def state_dict(self) -> dict[str, Any]:
         return {"strategy": self.strategy, "replay_k": self.replay_k}

@@ -11,7 +11,7 @@ and ``sqrt(a^2 + b^2) <= a + b = d <= sqrt(2) * ||z - z'||``: every point within
 ``eps1`` of the query under Eq. 3 is also within ``eps1`` in the embedding, and
 the embedded order approximates the Eq. 3 order. The index therefore asks FAISS
 for ``candidate_factor * n`` embedded nearest candidates, reranks them by the
-exact Eq. 3 distance (:func:`~torchrl_hcg.objectives.bounds.augmented_distance`),
+exact Eq. 3 distance (:func:`~torchrl_hcg.functional.augmented_distance`),
 drops those with ``d >= eps1`` and keeps the ``n`` closest.
 
 The caller passes already-normalised states and relative goals (for instance the
@@ -46,7 +46,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
-from torchrl_hcg.objectives.bounds import augmented_distance
+from torchrl_hcg.functional import augmented_distance
 
 __all__ = ["NeighbourIndex"]
 

@@ -22,10 +22,13 @@ class HERRelabel(Transform):
     :class:`~torchrl_hcg.data.RelativeGoal`) *after* this one so it is never stale.
 
     The goals come from the batch itself when it holds ``goal_key``/``mask_key`` (e.g.
-    ``HERRelabel(...)(rb.sample())``) and otherwise from ``sampler.last_draw``: a stock
+    ``HERRelabel(...)(rb.sample())``) and otherwise from the bound sampler's
+    :attr:`~torchrl_hcg.data.HERSampler.last_draw`: a stock
     :class:`~torchrl.data.TensorDictReplayBuffer` runs its transform *before* it writes
     the sampler's ``info`` into the batch, so the transform reads the draw of the sampler
-    it is bound to. Each draw is consumed once.
+    it is bound to. That hand-over is per thread (TorchRL runs sampler and transform of one
+    ``_sample`` call in one thread), so it stays correct under ``prefetch=N``. Each draw is
+    consumed once.
 
     On ``extend`` (the inverse pass) it checks that every written row is one episode
     (no ``done`` before the last step), at a cost of O(new steps).
@@ -67,25 +70,33 @@ class HERRelabel(Transform):
         goal_key: str | None = None,
         mask_key: str | None = None,
     ) -> None:
-        super().__init__(in_keys=[], out_keys=[])
         if not callable(reward_fn):
             raise TypeError(f"reward_fn must be callable, got {type(reward_fn).__name__}.")
+        next_desired_goal_key = unravel_key(("next", desired_goal_key))
+        goal_key = goal_key or (sampler.goal_key if sampler is not None else "her_goal")
+        mask_key = mask_key or (sampler.mask_key if sampler is not None else "her_mask")
+        # reads the goal and the post-step achieved goal (the hindsight goals and mask come from
+        # the batch's goal_key/mask_key or the sampler's draw); writes both goals, reward and mask
+        super().__init__(
+            in_keys=[desired_goal_key, achieved_goal_key],
+            out_keys=[desired_goal_key, next_desired_goal_key, reward_key, mask_key],
+        )
         self.reward_fn = reward_fn
         self.sampler = sampler
         self.desired_goal_key = desired_goal_key
-        self.next_desired_goal_key = unravel_key(("next", desired_goal_key))
+        self.next_desired_goal_key = next_desired_goal_key
         self.achieved_goal_key = achieved_goal_key
         self.reward_key = reward_key
         self.done_key = done_key
-        self.goal_key = goal_key or (sampler.goal_key if sampler is not None else "her_goal")
-        self.mask_key = mask_key or (sampler.mask_key if sampler is not None else "her_mask")
+        self.goal_key = goal_key
+        self.mask_key = mask_key
 
     def _draw(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         goals = tensordict.get(self.goal_key, None)
         mask = tensordict.get(self.mask_key, None)
         if goals is not None and mask is not None:
             return goals, mask
-        draw = self.sampler.last_draw if self.sampler is not None else None
+        draw = self.sampler.pop_draw() if self.sampler is not None else None
         if draw is None:
             raise RuntimeError(
                 f"HERRelabel found no hindsight goals: the batch has no {self.goal_key!r}/"
@@ -93,7 +104,6 @@ class HERRelabel(Transform):
                 f"buffer's sampler (HERRelabel(reward_fn, sampler=sampler)) or call it on a "
                 f"batch returned by rb.sample()."
             )
-        self.sampler.last_draw = None
         return draw[self.goal_key], draw[self.mask_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -4,6 +4,8 @@ from __future__ import annotations
 from tensordict import NestedKey, TensorDictBase, unravel_key
 from torchrl.envs.transforms import Transform
 
+from torchrl_hcg.functional import relative_goal
+
 
 def _next(key: NestedKey) -> tuple:
     return unravel_key(("next", key))
@@ -14,8 +16,11 @@ class RelativeGoal(Transform):
 
     Place it after :class:`~torchrl_hcg.data.HERRelabel` in a replay buffer's transform so
     it is computed from the relabelled goal (never stale); it also works as an env
-    transform. For rotation goals (Hand tasks) the difference is taken component-wise on
-    the stored representation (position and quaternion), see ``docs/method.md``.
+    transform. Its output is what :class:`~torchrl_hcg.data.ReplayNeighbourIndex` queries
+    read (``relative_goal_key``): the HCG loss's neighbour search for ``(s_{t+1}, g̃)`` uses
+    ``("next", "relative_goal")`` of the batch instead of recomputing it. For rotation goals
+    (Hand tasks) the difference is taken component-wise on the stored representation
+    (position and quaternion), see ``docs/method.md``.
 
     Keyword Args:
         desired_goal_key, achieved_goal_key, out_key: the keys read and written; the same
@@ -58,7 +63,7 @@ class RelativeGoal(Transform):
             raise ValueError(
                 f"{dk!r} of shape {tuple(desired.shape)} and {ak!r} of shape {tuple(achieved.shape)} differ."
             )
-        td.set(ok, desired - achieved)
+        td.set(ok, relative_goal(desired, achieved))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._write(tensordict, prefix=False)

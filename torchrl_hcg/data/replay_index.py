@@ -3,19 +3,36 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Protocol, runtime_checkable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
 from torchrl_hcg.data.her import HERSampler, _episode_shape, read_storage
 from torchrl_hcg.data.neighbour_index import NeighbourIndex
-from torchrl_hcg.modules.models import GoalNormalizer
+from torchrl_hcg.functional import GOAL_SPACES, goal_feature
 
 logger = logging.getLogger(__name__)
 
-GOAL_SPACES = ("relative", "absolute")
+#: the default payload keys (the storage keys of s_t, g, g_s and a_t); see ``*_key`` arguments
 PAYLOAD_KEYS = ("observation", "desired_goal", "achieved_goal", "action")
+
+
+@runtime_checkable
+class GoalFeatureNormalizer(Protocol):
+    """What the index needs of a normaliser (e.g. :class:`~torchrl_hcg.modules.GoalNormalizer`):
+    ``obs``, ``goal`` and ``rel_goal`` map raw tensors to normalised ones; ``obs_dim`` and
+    ``goal_dim`` are their widths."""
+
+    obs_dim: int
+    goal_dim: int
+
+    def obs(self, x: torch.Tensor) -> torch.Tensor: ...
+
+    def goal(self, x: torch.Tensor) -> torch.Tensor: ...
+
+    def rel_goal(self, x: torch.Tensor) -> torch.Tensor: ...
 
 
 class ReplayNeighbourIndex:
@@ -24,7 +41,14 @@ class ReplayNeighbourIndex:
     The indexed set (Algorithm 1 stores both) holds ``max_points`` augmented states
     ``(s_t, g̃)`` of uniformly drawn stored transitions: a fraction ``1 - hindsight_fraction``
     under their original goal and the rest under a hindsight goal drawn at build time
-    (HER ``future``: ``ag_{t'+1}``, ``t'`` uniform in ``[t, T-1]``). Features are the
+    (HER ``future``: ``ag_{t'+1}``, ``t'`` uniform in ``[t, T-1]``). With
+    ``max_points=None`` (or ``"all"``) it holds the whole buffer instead: each of the ``N``
+    stored transitions once under its original goal, plus ``round(N·h/(1-h))`` hindsight
+    points for ``h = hindsight_fraction < 1`` (each transition ``⌊h/(1-h)⌋`` times, the
+    remainder a random subset without repeats), so the hindsight share stays ``h`` and
+    ``M = N/(1-h)`` (``2N`` at the default 0.5: every transition twice, as Algorithm 1
+    stores it); ``h = 1`` indexes each transition once under a hindsight goal (``M = N``).
+    Features are the
     *normalised* observation and relative goal (``goal_space="relative"``, Section 3.1)
     or absolute goal (``"absolute"``, the ablation), computed with the current
     normaliser statistics. Each point keeps the raw ``observation``, ``desired_goal``,
@@ -32,18 +56,28 @@ class ReplayNeighbourIndex:
     the raw goal feature (``goal_feature``) for the curriculum.
 
     Queries normalise with the statistics of the moment; they drift slowly, and the
-    index is rebuilt every few episodes (see :class:`~torchrl_hcg.trainers.HCGHook`).
+    index is rebuilt every few episodes (see :class:`~torchrl_hcg.data.HCGUpdater`).
+    A query's relative goal is read from ``relative_goal_key`` when the queried tensordict
+    holds it (as :class:`~torchrl_hcg.data.RelativeGoal` writes it after relabelling, at the
+    root and under ``"next"``) and computed from its goals otherwise.
 
     Args:
-        normalizer: the networks' shared :class:`~torchrl_hcg.modules.GoalNormalizer`.
+        normalizer: the networks' shared normaliser (:class:`GoalFeatureNormalizer`, e.g.
+            :class:`~torchrl_hcg.modules.GoalNormalizer`).
         index: the FAISS index (its ``state_weight``, ``num_clusters``, ``num_neighbours``
             and ``radius`` are the paper's ``l``, ``K``, ``n`` and ``ε1``).
 
     Keyword Args:
-        max_points: indexed points per build.
+        max_points: indexed points per build (at most twice the stored transitions);
+            ``None`` or ``"all"``: the whole buffer, see above.
         hindsight_fraction: share of indexed points under hindsight goals.
         goal_space: ``"relative"`` (g̃ = g - g_s) or ``"absolute"`` (g).
         min_episodes: below this many stored episodes the index stays empty.
+        achieved_goal_key: the post-step achieved goal ``ag_{t+1}`` hindsight goals are read from.
+        observation_key, desired_goal_key, state_goal_key, action_key: the stored ``s_t``,
+            ``g``, ``g_s`` (the achieved goal of ``s_t``) and ``a_t``; the payload keeps them
+            under the same keys, and queries read the first three from the queried tensordict.
+        relative_goal_key: the relative goal a query reads when present.
         generator: RNG of the build-time draws.
 
     Examples:
@@ -65,49 +99,83 @@ class ReplayNeighbourIndex:
 
     def __init__(
         self,
-        normalizer: GoalNormalizer,
+        normalizer: GoalFeatureNormalizer,
         index: NeighbourIndex | None = None,
         *,
-        max_points: int = 100_000,
+        max_points: int | str | None = 100_000,
         hindsight_fraction: float = 0.5,
         goal_space: str = "relative",
         min_episodes: int = 1,
-        achieved_goal_key=("next", "achieved_goal"),
+        achieved_goal_key: NestedKey = ("next", "achieved_goal"),
+        observation_key: NestedKey = "observation",
+        desired_goal_key: NestedKey = "desired_goal",
+        state_goal_key: NestedKey = "achieved_goal",
+        action_key: NestedKey = "action",
+        relative_goal_key: NestedKey = "relative_goal",
         generator: torch.Generator | None = None,
     ) -> None:
         if goal_space not in GOAL_SPACES:
             raise ValueError(f"goal_space must be one of {GOAL_SPACES}, got {goal_space!r}.")
         if not 0.0 <= hindsight_fraction <= 1.0:
             raise ValueError(f"hindsight_fraction must be in [0, 1], got {hindsight_fraction}.")
-        if max_points <= 0:
-            raise ValueError(f"max_points must be positive, got {max_points}.")
+        if max_points == "all":
+            max_points = None
+        if max_points is not None and (
+            not isinstance(max_points, int) or isinstance(max_points, bool) or max_points <= 0
+        ):
+            raise ValueError(f"max_points must be a positive int, None or 'all', got {max_points!r}.")
         self.normalizer = normalizer
         self.index = index if index is not None else NeighbourIndex()
-        self.max_points = int(max_points)
+        self.max_points = None if max_points is None else int(max_points)
         self.hindsight_fraction = float(hindsight_fraction)
         self.goal_space = goal_space
         self.min_episodes = int(min_episodes)
         self.achieved_goal_key = achieved_goal_key
+        self.observation_key = observation_key
+        self.desired_goal_key = desired_goal_key
+        self.state_goal_key = state_goal_key
+        self.action_key = action_key
+        self.relative_goal_key = relative_goal_key
         self.generator = generator
         self.version = 0
         self.last_build_s = 0.0
         self.is_hindsight = torch.zeros(0, dtype=torch.bool)
 
     # ------------------------------------------------------------------ features
+    @property
+    def payload_keys(self) -> tuple[NestedKey, ...]:
+        """The stored keys each indexed point keeps (besides ``goal_feature``)."""
+        return (self.observation_key, self.desired_goal_key, self.state_goal_key, self.action_key)
+
     def goal_feature(self, desired_goal: torch.Tensor, achieved_goal: torch.Tensor) -> torch.Tensor:
-        """The raw goal coordinate of an augmented state: g̃ = g - g_s, or g."""
-        return desired_goal - achieved_goal if self.goal_space == "relative" else desired_goal
+        """The raw goal coordinate of an augmented state: g̃ = g - g_s, or g
+        (:func:`torchrl_hcg.functional.goal_feature`)."""
+        return goal_feature(desired_goal, achieved_goal, self.goal_space)
 
     @torch.no_grad()
     def features(
-        self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor
+        self,
+        observation: torch.Tensor,
+        desired_goal: torch.Tensor,
+        achieved_goal: torch.Tensor | None,
+        relative_goal: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised ``(s, g̃)`` (or ``(s, g)``) search features; a given ``relative_goal``
+        is used instead of ``desired_goal - achieved_goal``."""
         s = self.normalizer.obs(observation)
         if self.goal_space == "relative":
-            g = self.normalizer.rel_goal(desired_goal - achieved_goal)
+            if relative_goal is None:
+                relative_goal = self.goal_feature(desired_goal, achieved_goal)
+            g = self.normalizer.rel_goal(relative_goal)
         else:
             g = self.normalizer.goal(desired_goal)
         return s, g
+
+    def td_features(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`features` of the augmented states in ``td`` (read with the index's keys)."""
+        rel = td.get(self.relative_goal_key, None) if self.goal_space == "relative" else None
+        achieved = td.get(self.state_goal_key) if rel is None else None
+        return self.features(td.get(self.observation_key), td.get(self.desired_goal_key), achieved, rel)
 
     # ------------------------------------------------------------------ build
     @property
@@ -131,41 +199,62 @@ class ReplayNeighbourIndex:
         n_eps, T = _episode_shape(storage)
         if n_eps < self.min_episodes:
             return
-        m = min(self.max_points, n_eps * T * 2)
         # the same uniform transitions and HER-future goal times as the replay sampler
         draws = HERSampler("future", achieved_goal_key=self.achieved_goal_key, generator=self.generator)
-        ep, t = draws.draw_transitions(n_eps, T, m)
+        if self.max_points is None:
+            ep, t, n_her = self._whole_buffer(n_eps, T)
+            m = ep.shape[0]
+        else:
+            m = min(self.max_points, n_eps * T * 2)
+            ep, t = draws.draw_transitions(n_eps, T, m)
+            n_her = int(round(m * self.hindsight_fraction))
         idx = (ep, t)
-        data = TensorDict({k: read_storage(storage, k, idx) for k in PAYLOAD_KEYS}, [m])
-        n_her = int(round(m * self.hindsight_fraction))
+        data = TensorDict({k: read_storage(storage, k, idx) for k in self.payload_keys}, [m])
         if n_her:
             goals = read_storage(
                 storage, self.achieved_goal_key, draws.draw_goal_times(ep[:n_her], t[:n_her], n_eps, T)
             )
-            data["desired_goal"][:n_her] = goals
-        data.set("goal_feature", self.goal_feature(data["desired_goal"], data["achieved_goal"]))
-        s, gf = self.features(data["observation"], data["desired_goal"], data["achieved_goal"])
+            data.get(self.desired_goal_key)[:n_her] = goals
+        desired, achieved = data.get(self.desired_goal_key), data.get(self.state_goal_key)
+        data.set("goal_feature", self.goal_feature(desired, achieved))
+        s, gf = self.features(data.get(self.observation_key), desired, achieved)
         self.index.build(s, gf, data)
         self.is_hindsight = torch.arange(m) < n_her
         self.version += 1
         self.last_build_s = time.perf_counter() - t0
         logger.debug("HCG index rebuilt: %d points, %d clusters, %.2fs", m, self.index.num_clusters, self.last_build_s)
 
+    def _whole_buffer(self, n_eps: int, T: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+        """``(ep, t, n_her)`` of the ``max_points=None`` set: ``n_her`` hindsight points first
+        (every transition ``n_her // N`` times, then a random subset of ``n_her % N`` without
+        repeats), then every stored transition once under its original goal (none if ``h = 1``)."""
+        n = n_eps * T
+        h = self.hindsight_fraction
+        n_her = n if h >= 1.0 else int(round(n * h / (1.0 - h)))
+        flat = torch.arange(n)
+        parts = [flat] * (n_her // n)
+        if n_her % n:
+            parts.append(torch.randperm(n, generator=self.generator)[: n_her % n])
+        if h < 1.0:
+            parts.append(flat)
+        flat = torch.cat(parts) if parts else flat[:0]
+        return flat // T, flat % T, n_her
+
     # ------------------------------------------------------------------ queries
     def query(self, td: TensorDictBase, *, exclude: torch.Tensor | None = None, gather: bool = True) -> TensorDict:
-        """Neighbours ``[B, n]`` of the augmented states in ``td`` (raw keys ``observation``,
-        ``desired_goal``, ``achieved_goal``); ``gather=False`` returns only their ``index``,
-        ``distance`` and ``mask``."""
-        s, g = self.features(td.get("observation"), td.get("desired_goal"), td.get("achieved_goal"))
+        """Neighbours ``[B, n]`` of the augmented states in ``td`` (raw ``observation_key``,
+        ``desired_goal_key`` and ``state_goal_key``, or ``relative_goal_key`` when present);
+        ``gather=False`` returns only their ``index``, ``distance`` and ``mask``."""
+        s, g = self.td_features(td)
         return self.index.query(s, g, exclude=exclude, gather=gather)
 
     def assign(self, td: TensorDictBase) -> torch.Tensor:
         """Nearest k-means cluster of each augmented state in ``td`` (``-1`` if the index is empty)."""
-        s, g = self.features(td.get("observation"), td.get("desired_goal"), td.get("achieved_goal"))
+        s, g = self.td_features(td)
         return self.index.assign(s, g)
 
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(points={self.num_points}, goal_space={self.goal_space!r}, "
-            f"max_points={self.max_points}, index={self.index!r})"
+            f"max_points={self.max_points if self.max_points is not None else 'all'}, index={self.index!r})"
         )

@@ -31,19 +31,17 @@ import math
 import torch
 from torch import Tensor
 
+# Eq. 3 lives in the neutral torchrl_hcg.functional (data/ uses it too); re-exported here
+from torchrl_hcg.functional import _check_finite_nonneg, augmented_distance
+
 __all__ = [
     "augmented_distance",
     "likelihood",
     "lipschitz_bound",
     "hcg_next_value",
+    "lipschitz_violation",
+    "unfamiliar",
 ]
-
-
-def _check_finite_nonneg(name: str, value: float) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        raise TypeError(f"{name} must be a float, got {type(value).__name__}.")
-    if math.isnan(value) or value < 0:
-        raise ValueError(f"{name} must be a non-negative number, got {value}.")
 
 
 def _check_pair(name_a: str, a: Tensor, name_b: str, b: Tensor) -> None:
@@ -52,71 +50,6 @@ def _check_pair(name_a: str, a: Tensor, name_b: str, b: Tensor) -> None:
             f"{name_a} and {name_b} must have the same shape, got "
             f"{tuple(a.shape)} and {tuple(b.shape)}."
         )
-
-
-def augmented_distance(
-    state: Tensor,
-    rel_goal: Tensor,
-    nb_state: Tensor,
-    nb_rel_goal: Tensor,
-    state_weight: float,
-) -> Tensor:
-    """Distance between augmented states (Eq. 3).
-
-    ``d((s, g~), (s', g~')) = l * ||s - s'||_2 + ||g~ - g~'||_2`` with ``l = state_weight``.
-
-    Args:
-        state: query states, ``[*B, Ds]``.
-        rel_goal: query relative goals, ``[*B, Dg]``.
-        nb_state: neighbour states, either ``[*B, Ds]`` (one neighbour per query) or
-            ``[*B, n, Ds]`` (``n`` neighbours per query; the query is broadcast).
-        nb_rel_goal: neighbour relative goals, same leading shape as ``nb_state``.
-        state_weight: the weight ``l >= 0`` of the state term.
-
-    Returns:
-        The distances, shaped like ``nb_state`` without its last dimension
-        (``[*B]`` or ``[*B, n]``).
-
-    Example:
-        >>> import torch
-        >>> s, g = torch.zeros(1, 2), torch.zeros(1, 1)
-        >>> nb_s = torch.tensor([[[3.0, 4.0]]])   # ||.|| = 5
-        >>> nb_g = torch.tensor([[[2.0]]])        # ||.|| = 2
-        >>> augmented_distance(s, g, nb_s, nb_g, state_weight=0.5)  # 0.5 * 5 + 2
-        tensor([[4.5000]])
-    """
-    _check_finite_nonneg("state_weight", state_weight)
-    if nb_state.shape[:-1] != nb_rel_goal.shape[:-1]:
-        raise ValueError(
-            f"nb_state and nb_rel_goal must have the same leading shape, got "
-            f"{tuple(nb_state.shape)} and {tuple(nb_rel_goal.shape)}."
-        )
-    if state.shape[-1] != nb_state.shape[-1]:
-        raise ValueError(
-            f"state and nb_state must share their last (feature) dimension, got "
-            f"state {tuple(state.shape)} and nb_state {tuple(nb_state.shape)}."
-        )
-    if rel_goal.shape[-1] != nb_rel_goal.shape[-1]:
-        raise ValueError(
-            f"rel_goal and nb_rel_goal must share their last (feature) dimension, got "
-            f"rel_goal {tuple(rel_goal.shape)} and nb_rel_goal {tuple(nb_rel_goal.shape)}."
-        )
-    if state.shape[:-1] != rel_goal.shape[:-1]:
-        raise ValueError(
-            f"state and rel_goal must have the same batch shape, got "
-            f"{tuple(state.shape)} and {tuple(rel_goal.shape)}."
-        )
-    if nb_state.dim() == state.dim() + 1:
-        state = state.unsqueeze(-2)
-        rel_goal = rel_goal.unsqueeze(-2)
-    elif nb_state.dim() != state.dim():
-        raise ValueError(
-            f"nb_state must be [*B, Ds] or [*B, n, Ds] for a state of shape "
-            f"{tuple(state.shape)}, got {tuple(nb_state.shape)}."
-        )
-    d_state = torch.linalg.vector_norm(state - nb_state, dim=-1)
-    d_goal = torch.linalg.vector_norm(rel_goal - nb_rel_goal, dim=-1)
-    return state_weight * d_state + d_goal
 
 
 def likelihood(q_self: Tensor, q_neighbours: Tensor, mask: Tensor) -> Tensor:
@@ -195,6 +128,86 @@ def lipschitz_bound(
     return values.amax(dim=-1)
 
 
+def lipschitz_violation(
+    q_self: Tensor, q_neighbours: Tensor, distance: Tensor, mask: Tensor, lipschitz: float
+) -> Tensor:
+    """How far the neighbours' values break Eq. 5: ``max_i (|Q(x) - Q(x^i)| - L * d(x, x^i))``
+    over the valid neighbours ``i`` (``-inf`` where there is none).
+
+    Eq. 5 says a value function that is ``L``-Lipschitz in the augmented state satisfies
+    ``|Q(x) - Q(x^i)| <= L * d(x, x^i)``; a positive violation means the critic's values
+    around ``x`` disagree more than the bound allows at the neighbours' actual distances,
+    the calibrated reading of "unfamiliar" (``familiarity="lipschitz"``). Eq. 6 as written
+    instead flags ``F <= eps2``, i.e. ``max_i |Q(x) - Q(x^i)| >= 1 / eps2`` whatever the
+    distances: with ``eps2 = 1`` a difference of 1 is flagged although ``L * eps1 = 5`` is allowed.
+
+    Args:
+        q_self: ``[B]`` ``Q(x, pi(x))``.
+        q_neighbours: ``[B, n]`` ``Q(x^i, pi(x^i))``.
+        distance: ``[B, n]`` Eq. 3 distances ``d(x, x^i)``.
+        mask: ``[B, n]`` bool, ``True`` for valid neighbours.
+        lipschitz: ``L >= 0``.
+
+    Example:
+        >>> import torch
+        >>> # |0 - (-3)| - 2 * 1 = 1 (broken);  |0 - (-1)| - 2 * 1 = -1 (within the bound)
+        >>> lipschitz_violation(torch.tensor([0.0, 0.0]), torch.tensor([[-3.0], [-1.0]]),
+        ...                     torch.tensor([[1.0], [1.0]]), torch.tensor([[True], [True]]), lipschitz=2.0)
+        tensor([ 1., -1.])
+    """
+    _check_finite_nonneg("lipschitz", lipschitz)
+    _check_mask(mask, q_neighbours, "q_neighbours")
+    _check_pair("q_neighbours", q_neighbours, "distance", distance)
+    if q_self.shape != q_neighbours.shape[:-1]:
+        raise ValueError(
+            f"q_self must be [B] matching q_neighbours [B, n], got q_self "
+            f"{tuple(q_self.shape)} and q_neighbours {tuple(q_neighbours.shape)}."
+        )
+    excess = (q_self.unsqueeze(-1) - q_neighbours).abs() - lipschitz * distance
+    excess = excess.masked_fill(~mask, -math.inf)
+    if excess.shape[-1] == 0:
+        return excess.new_full(excess.shape[:-1], -math.inf)
+    return excess.amax(dim=-1)
+
+
+#: ``familiarity``: when a next state counts as unfamiliar (Eq. 6's first case fails)
+FAMILIARITY_RULES = ("threshold", "lipschitz")  # F <= eps2 (Eq. 6 as written) | Eq. 5 broken
+
+
+def unfamiliar(
+    F: Tensor,
+    violation: Tensor,
+    num_neighbours: Tensor,
+    *,
+    rule: str = "threshold",
+    eps2: float = 1.0,
+    min_neighbours: int = 1,
+) -> Tensor:
+    """``[B]`` bool: where the bound of Eq. 6 applies.
+
+    A state needs at least ``min_neighbours`` valid neighbours (a max over one or two
+    executed actions is a loose bound), and then is unfamiliar by ``rule``:
+    ``"threshold"``: ``F <= eps2`` (Eq. 6 as written); ``"lipschitz"``: the neighbours' values
+    break Eq. 5 (:func:`lipschitz_violation` ``> 0``).
+
+    Example:
+        >>> import torch
+        >>> F, viol, n = torch.tensor([0.5, 0.5, 9.0]), torch.tensor([-1.0, 2.0, 2.0]), torch.tensor([3, 3, 1])
+        >>> unfamiliar(F, viol, n, rule="threshold", eps2=1.0)
+        tensor([ True,  True, False])
+        >>> unfamiliar(F, viol, n, rule="lipschitz", min_neighbours=2)
+        tensor([False,  True, False])
+    """
+    if rule not in FAMILIARITY_RULES:
+        raise ValueError(f"familiarity must be one of {list(FAMILIARITY_RULES)}, got {rule!r}.")
+    if not isinstance(min_neighbours, int) or min_neighbours < 1:
+        raise ValueError(f"min_neighbours must be an integer >= 1, got {min_neighbours!r}.")
+    _check_finite_nonneg("eps2", eps2)
+    enough = num_neighbours >= min_neighbours
+    flagged = F <= eps2 if rule == "threshold" else violation > 0
+    return enough & flagged
+
+
 BOUND_MODES = ("replace", "max")  # Eq. 6 as written | the bound may only raise the value
 
 
@@ -212,6 +225,8 @@ def hcg_next_value(
     has_neighbours: Tensor,
     eps2: float,
     mode: str = "replace",
+    *,
+    unfamiliar_mask: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The modified next-state value of Eq. 6.
 
@@ -229,6 +244,8 @@ def hcg_next_value(
             neighbour (``mask.any(-1)``).
         eps2: the likelihood threshold ``eps2 >= 0``.
         mode: ``"replace"`` (Eq. 6) or ``"max"``.
+        unfamiliar_mask: ``[B]`` bool from :func:`unfamiliar` (another familiarity rule or a
+            minimum neighbour count); ``None`` uses ``(F <= eps2) & has_neighbours``.
 
     Returns:
         ``(value, replaced)``: ``value`` ``[B]`` the next-state value to bootstrap
@@ -255,7 +272,12 @@ def hcg_next_value(
     if has_neighbours.dtype != torch.bool:
         raise TypeError(f"has_neighbours must be a bool tensor, got {has_neighbours.dtype}.")
     check_bound_mode(mode)
-    replaced = (F <= eps2) & has_neighbours
+    if unfamiliar_mask is None:
+        replaced = (F <= eps2) & has_neighbours
+    else:
+        if unfamiliar_mask.shape != q_policy.shape or unfamiliar_mask.dtype != torch.bool:
+            raise ValueError(f"unfamiliar_mask must be a bool tensor of shape {tuple(q_policy.shape)}.")
+        replaced = unfamiliar_mask & has_neighbours
     if mode == "max":
         replaced = replaced & (bound > q_policy)
     value = torch.where(replaced, bound, q_policy)

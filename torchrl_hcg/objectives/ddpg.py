@@ -9,6 +9,27 @@ from tensordict.nn import TensorDictModule
 from torchrl.objectives import DDPGLoss, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 
+#: values of the ``optim.precision`` config field
+PRECISIONS = ("fp32", "bf16", "auto")
+
+
+def resolve_precision(name: str) -> torch.dtype:
+    """The matmul dtype of the update for an ``optim.precision`` value: ``"fp32"``,
+    ``"bf16"``, or ``"auto"`` (bf16 where the CPU has native bf16, i.e. AMX or
+    AVX-512-BF16 (:func:`~torchrl_hcg.objectives.hcg.native_bf16`), fp32 elsewhere).
+
+    Examples:
+        >>> resolve_precision("fp32"), resolve_precision("bf16")
+        (torch.float32, torch.bfloat16)
+    """
+    if name not in PRECISIONS:
+        raise ValueError(f"precision={name!r} is unknown; expected one of {list(PRECISIONS)}.")
+    if name == "auto":
+        from torchrl_hcg.objectives.hcg import native_bf16  # hcg imports this module
+
+        return torch.bfloat16 if native_bf16() else torch.float32
+    return {"fp32": torch.float32, "bf16": torch.bfloat16}[name]
+
 
 class GoalDDPGLoss(DDPGLoss):
     """TorchRL's DDPG loss with the three changes baselines HER makes.
@@ -32,6 +53,8 @@ class GoalDDPGLoss(DDPGLoss):
         action_l2: weight of the action penalty (baselines 1.0).
         max_action: action bound used to scale the penalty.
         clip_return: clip targets to ``[-1/(1-γ), 0]`` if True.
+        matmul_dtype: ``torch.float32`` (default) or ``torch.bfloat16``: the dtype of the
+            networks' matrix products (see :meth:`set_precision`).
 
     Examples:
         >>> import torch
@@ -59,6 +82,7 @@ class GoalDDPGLoss(DDPGLoss):
         max_action: float = 1.0,
         clip_return: bool = True,
         loss_function: str = "l2",
+        matmul_dtype: torch.dtype = torch.float32,
     ) -> None:
         if not 0.0 < gamma < 1.0:
             raise ValueError(f"gamma must be in (0, 1), got {gamma}.")
@@ -74,6 +98,35 @@ class GoalDDPGLoss(DDPGLoss):
         self.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
         self._share_buffers_with_targets()
         self._bind_fast_path()
+        self._compiled: dict[str, torch.nn.Module] = {}
+        self.set_precision(matmul_dtype)
+
+    # ------------------------------------------------------------------ precision / compile
+    def set_precision(self, matmul_dtype: torch.dtype) -> None:
+        """Runs every network call of the loss (online and target) in ``matmul_dtype``.
+
+        ``torch.bfloat16`` wraps each call in ``torch.autocast`` (the linear layers'
+        matrix products in bf16 with fp32 accumulation; the normaliser and the
+        parameters stay fp32, so the optimisers update fp32 master weights) and casts its
+        output back to fp32, so targets, clipping, losses and metrics are fp32. It pays
+        only on a CPU with native bf16 (AMX, AVX-512-BF16; see
+        :func:`torchrl_hcg.objectives.hcg.native_bf16`). ``torch.float32`` (default)
+        leaves the calls exactly as they are.
+        """
+        if matmul_dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"matmul_dtype must be torch.float32 or torch.bfloat16, got {matmul_dtype}.")
+        self.__dict__["matmul_dtype"] = matmul_dtype
+        device = next(iter(self.actor_network_params.values(True, True))).device
+        self.__dict__["_amp_device"] = device.type
+
+    def compile_networks(self, **compile_kwargs) -> None:
+        """Calls the networks through ``torch.compile`` wrappers (forward and, through
+        AOTAutograd, backward; they share the modules' parameters). The modules themselves
+        stay eager, so the collector's policy is unaffected. Fast path only."""
+        if not self._fast:
+            raise RuntimeError("compile_networks needs the fast path (single-output TensorDictModules).")
+        for which in ("actor", "value", "target_actor", "target_value", "detached_value"):
+            self._compiled[which] = torch.compile(self._net(which).module, **compile_kwargs)
 
     def _share_buffers_with_targets(self) -> None:
         for name in ("actor_network", "value_network"):
@@ -118,7 +171,15 @@ class GoalDDPGLoss(DDPGLoss):
 
     def call_net(self, which: str, td: TensorDictBase, **overrides: torch.Tensor) -> torch.Tensor:
         """Calls ``actor``/``value``/``target_actor``/``target_value``/``detached_value`` on
-        the tensors of ``td`` (entries in ``overrides`` replace keys) and returns its output."""
+        the tensors of ``td`` (entries in ``overrides`` replace keys) and returns its output
+        (in fp32; under bf16 precision the call runs under autocast, see :meth:`set_precision`)."""
+        if self.matmul_dtype is torch.bfloat16:
+            with torch.autocast(self._amp_device, dtype=torch.bfloat16):
+                out = self._call_net(which, td, overrides)
+            return out.float()
+        return self._call_net(which, td, overrides)
+
+    def _call_net(self, which: str, td: TensorDictBase, overrides: dict) -> torch.Tensor:
         net = self._net(which) if self._fast else None
         if net is None:  # generic TorchRL path
             module = self.actor_network if "actor" in which else self.value_network
@@ -135,7 +196,7 @@ class GoalDDPGLoss(DDPGLoss):
             with params.to_module(module, preserve_module_state=False):
                 return module(sub).get(module.out_keys[0])
         args = [overrides[k] if k in overrides else td.get(k) for k in net.in_keys]
-        return net.module(*args)
+        return self._compiled.get(which, net.module)(*args)
 
     # ------------------------------------------------------------------ targets
     def _target_actor_value(self, next_td: TensorDictBase) -> torch.Tensor:

@@ -8,7 +8,15 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from torchrl_hcg.objectives.bounds import check_bound_mode, hcg_next_value, likelihood, lipschitz_bound
+from torchrl_hcg.objectives.bounds import (
+    FAMILIARITY_RULES,
+    check_bound_mode,
+    hcg_next_value,
+    likelihood,
+    lipschitz_bound,
+    lipschitz_violation,
+    unfamiliar,
+)
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
 
 if TYPE_CHECKING:  # the data package imports objectives.bounds
@@ -82,6 +90,12 @@ class HCGDDPGLoss(GoalDDPGLoss):
         bound_mode: ``"replace"`` (Eq. 6: the bound replaces the value of an unfamiliar
             next state) or ``"max"`` (it may only raise it); see
             :func:`~torchrl_hcg.objectives.bounds.hcg_next_value`.
+        familiarity: when a next state is unfamiliar: ``"threshold"`` (``F <= ε2``, Eq. 6 as
+            written) or ``"lipschitz"`` (its neighbours' values break Eq. 5,
+            ``|Q' - Q'_i| > L·d_i`` for some ``i``: ε2 tied to L and the distances); see
+            :func:`~torchrl_hcg.objectives.bounds.unfamiliar`.
+        min_neighbours: the bound applies (and a point counts as valid for the curriculum)
+            only with at least this many neighbours.
         use_bound: False gives the plain DDPG target (ablation) while still logging F.
         neighbour_dtype: ``torch.bfloat16`` runs the neighbours' forward passes under CPU
             autocast (see ``benchmarks/hcg_overhead.py`` for its error against fp32); it pays
@@ -115,6 +129,8 @@ class HCGDDPGLoss(GoalDDPGLoss):
         lipschitz: float = 5.0,
         eps2: float = 1.0,
         bound_mode: str = "replace",
+        familiarity: str = "threshold",
+        min_neighbours: int = 1,
         use_bound: bool = True,
         neighbour_dtype: torch.dtype = torch.float32,
         **kwargs,
@@ -130,6 +146,12 @@ class HCGDDPGLoss(GoalDDPGLoss):
         self.lipschitz = float(lipschitz)
         self.eps2 = float(eps2)
         self.bound_mode = check_bound_mode(bound_mode, "bound_mode")
+        if familiarity not in FAMILIARITY_RULES:
+            raise ValueError(f"familiarity must be one of {list(FAMILIARITY_RULES)}, got {familiarity!r}.")
+        if not isinstance(min_neighbours, int) or isinstance(min_neighbours, bool) or min_neighbours < 1:
+            raise ValueError(f"min_neighbours must be an integer >= 1, got {min_neighbours!r}.")
+        self.familiarity = familiarity
+        self.min_neighbours = min_neighbours
         self.use_bound = use_bound
         self.neighbour_dtype = neighbour_dtype
         self._cache_version = -1
@@ -205,11 +227,24 @@ class HCGDDPGLoss(GoalDDPGLoss):
         has_nb = mask.any(-1)
         F = likelihood(q_policy, q_nb_pi, mask)
         bound = lipschitz_bound(q_nb_a, dist, mask, self.lipschitz)
-        value, replaced = hcg_next_value(q_policy, F, bound, has_nb, self.eps2, self.bound_mode)
+        flagged = self._unfamiliar(q_policy, q_nb_pi, dist, mask, F)
+        value, replaced = hcg_next_value(q_policy, F, bound, has_nb, self.eps2, self.bound_mode,
+                                         unfamiliar_mask=flagged)
         if not self.use_bound:
             value, replaced = q_policy, torch.zeros_like(replaced)
         return {"value": value, "q_policy": q_policy, "replaced": replaced, "has_neighbours": has_nb,
-                "F": F, "bound": bound, "mask": mask}
+                "F": F, "bound": bound, "mask": mask, "unfamiliar": flagged}
+
+    def _unfamiliar(self, q_self: torch.Tensor, q_nb: torch.Tensor, dist: torch.Tensor, mask: torch.Tensor,
+                    F: torch.Tensor) -> torch.Tensor:
+        """Where the bound applies, by ``familiarity`` and ``min_neighbours``."""
+        if self.familiarity == "lipschitz":
+            dist = dist.masked_fill(~mask, 0.0)  # invalid slots may hold inf; they are masked out anyway
+            violation = lipschitz_violation(q_self, q_nb, dist, mask, self.lipschitz)
+        else:
+            violation = torch.full_like(q_self, -float("inf"))
+        return unfamiliar(F, violation, mask.sum(-1), rule=self.familiarity, eps2=self.eps2,
+                          min_neighbours=self.min_neighbours)
 
     @torch.no_grad()
     def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
@@ -224,14 +259,15 @@ class HCGDDPGLoss(GoalDDPGLoss):
             "hcg/neighbour_fraction": has_nb.float().mean(),
             "hcg/mean_neighbours": mask.sum(-1).float().mean(),
             "hcg/mean_F": finite_F.mean() if finite_F.numel() else torch.tensor(float("nan")),
-            "hcg/unfamiliar_fraction": (has_nb & (F <= self.eps2)).float().mean(),
+            "hcg/unfamiliar_fraction": terms["unfamiliar"].float().mean(),
             "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else torch.tensor(float("nan")),
         }
         return terms["value"], info
 
     @torch.no_grad()
     def validity(self, points: TensorDictBase, exclude: torch.Tensor | None = None) -> torch.Tensor:
-        """``F > ε2`` (Eq. 4) of augmented states ``points`` with their indexed neighbours;
+        """Familiar (``F > ε2``, Eq. 4, or Eq. 5 unbroken with ``familiarity="lipschitz"``)
+        augmented states ``points`` with at least ``min_neighbours`` indexed neighbours;
         points without neighbours are not valid (their visitation is unexplored)."""
         q_self, _ = self.target_values(points)
         nb = self.index.query(points, exclude=exclude, gather=False)
@@ -240,4 +276,5 @@ class HCGDDPGLoss(GoalDDPGLoss):
         if mask.any():
             q_nb[mask], _ = self.neighbour_values(nb["index"][mask])
         F = likelihood(q_self, q_nb, mask)
-        return mask.any(-1) & (F > self.eps2)
+        flagged = self._unfamiliar(q_self, q_nb, nb["distance"], mask, F)
+        return (mask.sum(-1) >= self.min_neighbours) & ~flagged

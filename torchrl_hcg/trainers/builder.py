@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import random
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -25,8 +26,8 @@ from torchrl_hcg.data import (
 from torchrl_hcg.envs import GOAL_TASKS, make_goal_env, make_reward_fn, task_family
 from torchrl_hcg.envs import horizon as env_horizon
 from torchrl_hcg.modules import GOAL_INPUTS, GaussianEpsilonExploration, make_goal_actor_critic
-from torchrl_hcg.objectives.bounds import BOUND_MODES
-from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
+from torchrl_hcg.objectives.bounds import BOUND_MODES, FAMILIARITY_RULES
+from torchrl_hcg.objectives.ddpg import PRECISIONS, GoalDDPGLoss, resolve_precision
 from torchrl_hcg.objectives.hcg import NEIGHBOUR_DTYPES, HCGDDPGLoss, resolve_neighbour_dtype
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer, LoopConfig
 from torchrl_hcg.trainers.hcg import P_VE_POINTS, HCGHook
@@ -112,14 +113,99 @@ def validate_config(cfg: Any) -> None:
         raise ValueError(
             f"Config field model.goal_input={goal_input!r} is unknown; expected one of {list(GOAL_INPUTS)}."
         )
+    min_nb = _get(cfg, "hcg.min_neighbours", 1)
+    if not isinstance(min_nb, int) or isinstance(min_nb, bool) or min_nb < 1:
+        raise ValueError(f"Config field hcg.min_neighbours must be an integer >= 1, got {min_nb!r}.")
+    points = _get(cfg, "hcg.max_index_points", None)
+    if points is not None and points != "all" and (
+        not isinstance(points, int) or isinstance(points, bool) or points <= 0
+    ):
+        raise ValueError(
+            f"Config field hcg.max_index_points={points!r} is not allowed; expected a positive integer, "
+            f"null or 'all' (the whole buffer)."
+        )
+    pool_candidates = _get(cfg, "hcg.pool_candidates", None)
+    if pool_candidates is not None and (
+        not isinstance(pool_candidates, int) or isinstance(pool_candidates, bool) or pool_candidates < 0
+    ):
+        raise ValueError(f"Config field hcg.pool_candidates={pool_candidates!r} must be an integer >= 0.")
+    weight = _get(cfg, "hcg.state_weight", None)
+    if weight is not None and weight != "balanced" and (
+        not isinstance(weight, (int, float)) or isinstance(weight, bool) or weight < 0
+    ):
+        raise ValueError(f"Config field hcg.state_weight must be a number >= 0 or 'balanced', got {weight!r}.")
     for field, allowed in (
         ("hcg.bound_mode", BOUND_MODES),
+        ("hcg.familiarity", FAMILIARITY_RULES),
         ("hcg.neighbour_dtype", NEIGHBOUR_DTYPES),
         ("hcg.p_ve_points", P_VE_POINTS),
+        ("hcg.candidate_pool", ("future", "pool")),  # torchrl_hcg.data.hcg_sampler.CANDIDATE_POOLS
     ):
         value = _get(cfg, field, allowed[0])
         if value not in allowed:
             raise ValueError(f"Config field {field}={value!r} is unknown; expected one of {list(allowed)}.")
+    _positive(cfg, "trainer.eval_envs")
+    eval_envs = int(_get(cfg, "trainer.eval_envs", 1))
+    test_episodes = int(_get(cfg, "trainer.test_episodes", 10))
+    if test_episodes % eval_envs:
+        raise ValueError(
+            f"Config field trainer.test_episodes={test_episodes} must be a multiple of trainer.eval_envs={eval_envs}."
+        )
+    eval_seed = _get(cfg, "trainer.eval_seed", None)
+    if eval_seed is not None and (not isinstance(eval_seed, int) or isinstance(eval_seed, bool) or eval_seed < 0):
+        raise ValueError(f"Config field trainer.eval_seed must be null or an integer >= 0, got {eval_seed!r}.")
+    for field, allowed in (
+        ("optim.precision", PRECISIONS),
+        ("optim.fused", ("auto", True, False)),
+        ("optim.compile", (False, True)),
+        ("optim.sample_block", (False, True)),
+    ):
+        value = _get(cfg, field, None)
+        if value is not None and not any(value is a or (isinstance(a, str) and value == a) for a in allowed):
+            raise ValueError(f"Config field {field}={value!r} is unknown; expected one of {list(allowed)}.")
+    # choices every replay kind reads or not (a misspelt one must not pass silently), and the
+    # fields read only after the run folder is opened: checked here, before any file is touched
+    from collections.abc import Sequence
+
+    from torchrl_hcg.data.her import STRATEGIES
+    from torchrl_hcg.utils.run_logger import BACKENDS, WANDB_MODES
+
+    for field, allowed in (
+        ("replay.strategy", STRATEGIES),
+        ("replay.storage", ("tensor", "memmap")),
+        ("logger.wandb_mode", WANDB_MODES),
+    ):
+        value = _get(cfg, field, allowed[0])
+        if value not in allowed:
+            raise ValueError(f"Config field {field}={value!r} is unknown; expected one of {list(allowed)}.")
+    backends = _get(cfg, "logger.backends", None)
+    if backends is not None:
+        if isinstance(backends, str) or not isinstance(backends, Sequence):
+            raise ValueError(f"Config field logger.backends={backends!r} must be a list, any of {list(BACKENDS)}.")
+        unknown = [b for b in backends if b not in BACKENDS]
+        if unknown:
+            raise ValueError(
+                f"Config field logger.backends={list(backends)!r}: {unknown} unknown; expected any of {list(BACKENDS)}."
+            )
+    hidden = _get(cfg, "model.hidden", None)
+    if hidden is not None and (
+        isinstance(hidden, str)
+        or not isinstance(hidden, Sequence)
+        or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)
+    ):
+        raise ValueError(f"Config field model.hidden={hidden!r} must be a list of positive integers, e.g. [256, 256].")
+    alpha = _get(cfg, "hcg.alpha", None)
+    if alpha is not None and (not isinstance(alpha, (int, float)) or isinstance(alpha, bool) or not -1 <= alpha <= 0):
+        raise ValueError(f"Config field hcg.alpha={alpha!r} must be a number in [-1, 0].")
+    every = _get(cfg, "trainer.checkpoint_every", None)
+    if every is not None and (not isinstance(every, int) or isinstance(every, bool) or every < 0):
+        raise ValueError(f"Config field trainer.checkpoint_every={every!r} must be an integer >= 0 (0: none).")
+    overwrite = _get(cfg, "overwrite", None)
+    if overwrite is not None and not isinstance(overwrite, bool):
+        raise ValueError(f"Config field overwrite={overwrite!r} must be true or false.")
+    resume = _get(cfg, "resume", None)
+    if resume is not None and not isinstance(resume, (str, Path)):
+        raise ValueError(f"Config field resume={resume!r} must be null, auto or the path of a run folder.")
     workers = int(_get(cfg, "env.num_workers", 1))
     per_cycle = int(_get(cfg, "trainer.episodes_per_cycle", 2))
     if per_cycle % workers:
@@ -225,6 +311,15 @@ def build_trainer(
         "seed": seed,
     }
     parts = REPLAY_KINDS[_get(cfg, "replay.kind", "her")](cfg, ctx)
+    precision = str(_get(cfg, "optim.precision", "fp32"))
+    matmul_dtype = resolve_precision(precision)
+    parts["loss"].set_precision(matmul_dtype)
+    compile_update = bool(_get(cfg, "optim.compile", False))
+    fused = _get(cfg, "optim.fused", "auto")
+    # auto: fused Adam wherever the update is not the exact fp32 recipe anyway (bf16 or compiled)
+    fused = (matmul_dtype is torch.bfloat16 or compile_update) if fused == "auto" else bool(fused)
+    logger.info("update: matmuls in %s (optim.precision=%s), fused Adam %s, compile %s",
+                matmul_dtype, precision, fused, compile_update)
     generator = torch.Generator().manual_seed(seed)
     size = int(_get(cfg, "replay.size", 1_000_000))
     rb = make_episode_buffer(
@@ -258,7 +353,8 @@ def build_trainer(
     )
     workers = int(_get(cfg, "env.num_workers", 1))
     collector = make_collector(env_fn, behaviour, loop.episodes_per_cycle * T, workers, seed)
-    eval_env = _env_factory(name, seed + EVAL_SEED_OFFSET, device, env_kwargs)()
+    eval_env = make_eval_env(name, seed, device, env_kwargs, int(_get(cfg, "trainer.eval_envs", 1)),
+                             _get(cfg, "trainer.eval_seed", None))
     return GoalDDPGTrainer(
         collector=collector,
         replay_buffer=rb,
@@ -277,7 +373,28 @@ def build_trainer(
         on_epoch=on_epoch,
         hooks=parts.get("hooks", []),
         seed=seed,
+        eval_seed=_get(cfg, "trainer.eval_seed", None),
+        fused=fused,
+        sample_block=bool(_get(cfg, "optim.sample_block", False)),
+        compile=compile_update,
     )
+
+
+def make_eval_env(
+    name: str, seed: int, device: str, kwargs: Mapping | None = None, num_envs: int = 1, eval_seed: int | None = None
+) -> EnvBase:
+    """The evaluation env: one env seeded ``seed + EVAL_SEED_OFFSET`` (its generator runs on
+    across evaluations), or with ``eval_seed`` set, envs seeded from ``eval_seed`` alone, so
+    every method and seed is evaluated on the same episodes. ``num_envs > 1`` batches them in
+    a :class:`~torchrl.envs.SerialEnv` (one policy call per step for all)."""
+    base = seed + EVAL_SEED_OFFSET if eval_seed is None else int(eval_seed)
+    if num_envs == 1:
+        return _env_factory(name, base, device, kwargs)()
+    from torchrl.envs import SerialEnv
+
+    env = SerialEnv(num_envs, [_env_factory(name, base + i, device, kwargs) for i in range(num_envs)])
+    env.set_seed(base)
+    return env
 
 
 def _ddpg_loss(cfg: Any, ctx: dict, cls: type = GoalDDPGLoss, index: Any = None, **kwargs) -> GoalDDPGLoss:
@@ -301,6 +418,19 @@ def _her(cfg: Any, ctx: dict) -> dict:
     return _her_parts(cfg, ctx, sampler)
 
 
+def balanced_state_weight(obs_dim: int, goal_dim: int) -> float:
+    """``l`` of Eq. 3 that weighs its two terms alike on normalised features: for two
+    independent states with unit-variance features, ``E||s - s'||^2 = 2 d_s`` and
+    ``E||g~ - g~'||^2 = 2 d_g``, so ``l = sqrt(d_g / d_s)`` gives both norms the same scale
+    (``hcg.state_weight=balanced``; 0.35 for Fetch Push's 25-d state and 3-d goal).
+
+    Examples:
+        >>> round(balanced_state_weight(25, 3), 3)
+        0.346
+    """
+    return math.sqrt(goal_dim / obs_dim)
+
+
 @register_replay_kind("hcg")
 def _hcg(cfg: Any, ctx: dict) -> dict:
     """HCG: the neighbour index, the curriculum sampler and the lower-bound target, each
@@ -312,13 +442,23 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         "state_weight": float, "num_clusters": int, "num_neighbours": int, "radius": float,
         "candidate_factor": int, "flat_max_size": int, "ivf_nlist": int, "ivf_nprobe": int,
     }
-    nn_index = NeighbourIndex(
-        seed=seed, **{k: cast(h(k, None)) for k, cast in index_keys.items() if h(k, None) is not None}
-    )
+    index_kwargs = {k: h(k, None) for k in index_keys if h(k, None) is not None}
+    if index_kwargs.get("state_weight") == "balanced":
+        index_kwargs["state_weight"] = balanced_state_weight(ctx["obs_dim"], ctx["goal_dim"])
+        logger.info("hcg.state_weight=balanced: l = sqrt(%d/%d) = %.3f", ctx["goal_dim"], ctx["obs_dim"],
+                    index_kwargs["state_weight"])
+    nn_index = NeighbourIndex(seed=seed, **{k: index_keys[k](v) for k, v in index_kwargs.items()})
+    # hcg.max_index_points: an int, or an explicit null / "all" = the whole buffer (unset: 100,000)
+    h_node = _get(cfg, "hcg", None)
+    max_points = h("max_index_points", 100_000)
+    if max_points == "all" or (
+        isinstance(h_node, Mapping) and "max_index_points" in h_node and h_node["max_index_points"] is None
+    ):
+        max_points = None
     index = ReplayNeighbourIndex(
         ctx["normalizer"],
         nn_index,
-        max_points=int(h("max_index_points", 100_000)),
+        max_points=None if max_points is None else int(max_points),
         hindsight_fraction=float(h("hindsight_fraction", 0.5)),
         goal_space="relative" if h("relative_goals", True) else "absolute",
         generator=torch.Generator().manual_seed(seed + 1),
@@ -329,6 +469,8 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
             index,
             replay_k=replay_k,
             num_candidates=int(h("num_candidates", 8)),
+            candidate_pool=str(h("candidate_pool", "future")),
+            pool_candidates=int(h("pool_candidates", 8)),
             curriculum=ClusterSkewedGMM(alpha=float(h("alpha", -0.5))),
         )
     else:
@@ -344,6 +486,8 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         lipschitz=float(h("lipschitz", 5.0)),
         eps2=float(h("eps2", 1.0)),
         bound_mode=str(h("bound_mode", "replace")),
+        familiarity=str(h("familiarity", "threshold")),
+        min_neighbours=int(h("min_neighbours", 1)),
         use_bound=bool(h("lower_bound", True)),
         neighbour_dtype=dtype,
     )

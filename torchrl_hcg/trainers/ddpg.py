@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import logging
 import random
-import shutil
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,6 +22,17 @@ from torchrl_hcg.data.her import HERSampler
 from torchrl_hcg.envs.goal_env import env_rng_state, set_env_rng_state
 from torchrl_hcg.modules.models import GoalNormalizer
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
+from torchrl_hcg.trainers.checkpoint import (
+    CheckpointDir,
+    CorruptCheckpointError,
+    dump_replay_buffer,
+    load_replay_buffer,
+    load_state,
+    non_finite_tensors,
+    save_state,
+    verify_generation,
+)
+from torchrl_hcg.trainers.finite import NonFiniteError, check_cycle, check_episodes, check_parameters
 
 logger = logging.getLogger(__name__)
 
@@ -63,15 +74,40 @@ class Counters:
 
 @torch.no_grad()
 def evaluate_episodes(env: EnvBase, policy: Callable, horizon: int, episodes: int) -> dict[str, float]:
-    """``episodes`` rollouts of ``policy`` on ``env`` (each from a reset, at most ``horizon``
-    steps); success is read at the last step. Returns ``eval/success_rate`` and
-    ``eval/return``, means over the episodes."""
-    successes, returns = [], []
-    for _ in range(episodes):
-        roll = env.rollout(horizon, policy, break_when_any_done=True)
-        successes.append(roll.get(("next", "is_success"))[..., -1, :].float().mean().item())
-        returns.append(roll.get(("next", "reward")).sum(-2).mean().item())
-    return {"eval/success_rate": float(np.mean(successes)), "eval/return": float(np.mean(returns))}
+    """``episodes`` rollouts of ``policy`` on ``env`` of ``horizon`` steps each, from resets.
+
+    ``env`` may be batched (e.g. a :class:`~torchrl.envs.SerialEnv` of ``n`` envs): the
+    policy is then called once per step for all of them and ``episodes`` must be a
+    multiple of ``n``. Episodes end only by truncation at ``horizon`` (the goal tasks).
+
+    Returns the means over the episodes of ``eval/success_rate`` (success read at the last
+    step, as baselines), ``eval/success_any`` (the goal reached at some step, the paper's
+    "achieved in an episode") and ``eval/return``.
+
+    Examples:
+        >>> from torchrl.envs import SerialEnv
+        >>> from torchrl_hcg.envs import make_goal_env
+        >>> env = SerialEnv(2, lambda: make_goal_env("PointMassGoal-v0", seed=0))
+        >>> out = evaluate_episodes(env, lambda td: td.set("action", td["desired_goal"] * 0), 50, 4)
+        >>> sorted(out), out["eval/return"] <= 0
+        (['eval/return', 'eval/success_any', 'eval/success_rate'], True)
+        >>> env.close()
+    """
+    width = int(env.batch_size.numel()) if len(env.batch_size) else 1
+    if episodes % width:
+        raise ValueError(f"{episodes} evaluation episodes are not a multiple of the {width} evaluation envs.")
+    last, anywhere, returns = [], [], []
+    for _ in range(episodes // width):
+        roll = env.rollout(horizon, policy, break_when_any_done=width == 1)
+        success = roll.get(("next", "is_success")).float()  # [..., T, 1]
+        last.append(success[..., -1, :].reshape(-1))
+        anywhere.append(success.amax(-2).reshape(-1))
+        returns.append(roll.get(("next", "reward")).sum(-2).reshape(-1))
+    return {
+        "eval/success_rate": torch.cat(last).double().mean().item(),
+        "eval/success_any": torch.cat(anywhere).double().mean().item(),
+        "eval/return": torch.cat(returns).double().mean().item(),
+    }
 
 
 def resume_seed(seed: int, episodes: int) -> int:
@@ -145,9 +181,20 @@ class GoalDDPGTrainer:
         on_cycle, on_epoch: callbacks (progress bars live in recipes).
         seed: the run's seed; with it, :meth:`load_checkpoint` reseeds the collector's
             envs (see above). ``None`` leaves them as built.
+        eval_seed: reseed ``eval_env`` with it before every evaluation (the same episodes
+            each time); ``None`` lets its generator run on (and saves it in checkpoints).
         hooks: objects with optional ``after_extend(trainer, episodes)``,
             ``before_update(trainer)``, ``after_cycle(trainer)``, ``metrics() -> dict``,
             ``state_dict``/``load_state_dict`` (e.g. the HCG index and curriculum).
+        fused: ``torch.optim.Adam(fused=True)``: one kernel per optimiser step (about half
+            the step's time on a CPU), equal to the default single-tensor Adam up to
+            rounding (not bit-identical). False (default) keeps the single-tensor Adam.
+        sample_block: draw the cycle's ``updates_per_cycle`` batches as one
+            ``replay_buffer.sample(updates_per_cycle * batch_size)`` before the first
+            gradient step and train on its consecutive slices. Same distribution, fewer
+            calls, but not the default's per-batch draw order (False, default).
+        compile: ``torch.compile`` the loss's network calls (forward and backward) and the
+            two optimiser steps (see ``benchmarks/throughput.py`` for when it wins).
     """
 
     def __init__(
@@ -170,6 +217,10 @@ class GoalDDPGTrainer:
         on_epoch: Callable[[GoalDDPGTrainer, dict], None] | None = None,
         hooks: list | None = None,
         seed: int | None = None,
+        eval_seed: int | None = None,
+        fused: bool = False,
+        sample_block: bool = False,
+        compile: bool = False,
     ) -> None:
         self.config = config or LoopConfig()
         self.config.validate()
@@ -189,10 +240,17 @@ class GoalDDPGTrainer:
         self.on_epoch = on_epoch
         self.hooks = list(hooks or [])
         self.seed = seed
+        self.eval_seed = eval_seed
         self.counters = Counters()
         self.target_updater = SoftUpdate(loss, eps=polyak)
-        self.actor_optim = torch.optim.Adam(self._trainable(loss.actor_network_params), lr=actor_lr)
-        self.critic_optim = torch.optim.Adam(self._trainable(loss.value_network_params), lr=critic_lr)
+        adam = {"fused": True} if fused else {}
+        self.actor_optim = torch.optim.Adam(self._trainable(loss.actor_network_params), lr=actor_lr, **adam)
+        self.critic_optim = torch.optim.Adam(self._trainable(loss.value_network_params), lr=critic_lr, **adam)
+        self.sample_block = bool(sample_block)
+        self._optim_step = self._optim_steps
+        if compile:
+            loss.compile_networks()
+            self._optim_step = torch.compile(self._optim_steps)
         sampler = replay_buffer.sampler
         self.norm_sampler = sampler if isinstance(sampler, HERSampler) else HERSampler("future")
         self._iter: Iterator | None = None
@@ -201,6 +259,10 @@ class GoalDDPGTrainer:
     @staticmethod
     def _trainable(params: TensorDictBase) -> list[torch.Tensor]:
         return [p for p in params.values(True, True) if p.requires_grad]
+
+    def _optim_steps(self) -> None:
+        self.critic_optim.step()
+        self.actor_optim.step()
 
     # ------------------------------------------------------------------ steps
     def collect(self) -> TensorDictBase:
@@ -229,17 +291,21 @@ class GoalDDPGTrainer:
                 hook.before_update(self)
         outs: list[TensorDictBase] = []
         masks: list[torch.Tensor] = []
-        n = self.config.updates_per_cycle
-        for _ in range(n):
-            batch = self.replay_buffer.sample(self.config.batch_size)
+        n, size = self.config.updates_per_cycle, self.config.batch_size
+        block = None
+        if self.sample_block and n:
+            with warnings.catch_warnings():  # TorchRL warns that n * size differs from the buffer's batch_size
+                warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+                block = self.replay_buffer.sample(n * size).split(size)  # one call: views, not copies
+        for i in range(n):
+            batch = block[i] if block is not None else self.replay_buffer.sample(size)
             out = self.loss(batch)
             self.critic_optim.zero_grad(set_to_none=True)
             self.actor_optim.zero_grad(set_to_none=True)
             # the actor loss sees detached critic parameters and the critic targets carry no
             # gradient, so one backward gives each network exactly its own gradient
             (out["loss_value"] + out["loss_actor"]).backward()
-            self.critic_optim.step()
-            self.actor_optim.step()
+            self._optim_step()
             self.counters.grad_steps += 1
             outs.append(out.detach())
             mask = batch.get(self.norm_sampler.mask_key, None)
@@ -267,7 +333,11 @@ class GoalDDPGTrainer:
 
     @torch.no_grad()
     def evaluate(self) -> dict[str, float]:
-        """Deterministic episodes on ``eval_env``; success is read at the last step."""
+        """``test_episodes`` deterministic episodes on ``eval_env`` (see :func:`evaluate_episodes`);
+        with ``eval_seed`` the env is reseeded first, so every evaluation (of every method and
+        seed sharing ``eval_seed``) plays the same episodes."""
+        if self.eval_seed is not None:  # the same evaluation episodes at every evaluation
+            self.eval_env.set_seed(self.eval_seed)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             return evaluate_episodes(self.eval_env, self.policy, self.horizon, self.config.test_episodes)
 
@@ -280,9 +350,11 @@ class GoalDDPGTrainer:
             steps0, grads0 = self.counters.env_steps, self.counters.grad_steps
             while self.counters.cycle < cfg.cycles_per_epoch:
                 tc = time.perf_counter()
-                self.collect()
+                episodes = self.collect()
+                check_episodes(self, episodes)  # before the update trains on them
                 tu = time.perf_counter()
-                self.update()
+                losses = self.update()
+                check_cycle(self, losses, None)  # losses, targets, parameters: a NaN stops the run here
                 self.sync_policy()
                 te = time.perf_counter()
                 for hook in self.hooks:
@@ -293,7 +365,15 @@ class GoalDDPGTrainer:
                 self.counters.cycle += 1
                 if self.on_cycle is not None:
                     self.on_cycle(self)
+            # the policy evaluated and checkpointed below is finite (hooks and callbacks ran since)
+            check_parameters(self)
             metrics = self.evaluate()
+            bad = [f"{k}={v}" for k, v in metrics.items() if not np.isfinite(v)]
+            if bad:
+                raise NonFiniteError(
+                    f"Non-finite evaluation {', '.join(bad)} in epoch {self.counters.epoch + 1}: the run stops; "
+                    "no checkpoint of this epoch is written."
+                )
             self.counters.epoch += 1
             self.counters.cycle = 0
             elapsed = time.perf_counter() - t0
@@ -320,7 +400,7 @@ class GoalDDPGTrainer:
                 self.run_logger.log(metrics, step=self.counters.env_steps)
             self._write_plot()
             if self.run_dir is not None and cfg.checkpoint_every and self.counters.epoch % cfg.checkpoint_every == 0:
-                self.save_checkpoint(self.run_dir / "checkpoint")
+                self.save_checkpoint(self.run_dir)
             if self.on_epoch is not None:
                 self.on_epoch(self, metrics)
         return self.counters.history
@@ -336,6 +416,9 @@ class GoalDDPGTrainer:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
+        """The trainer's state: tensors, numbers, strings and containers of them (numpy RNG
+        states included, converted by :func:`~torchrl_hcg.trainers.checkpoint.save_state`),
+        so that a checkpoint loads with ``torch.load(weights_only=True)``."""
         return {
             "loss": self.loss.state_dict(),
             "actor_optim": self.actor_optim.state_dict(),
@@ -359,14 +442,17 @@ class GoalDDPGTrainer:
             return None
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores :meth:`state_dict` (as read back by
+        :func:`~torchrl_hcg.trainers.checkpoint.load_state`)."""
         self.loss.load_state_dict(state["loss"])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.counters = Counters(**state["counters"])
         self._last_losses = state.get("last_losses", {})
         torch.set_rng_state(state["rng"]["torch"])
-        np.random.set_state(state["rng"]["numpy"])
-        random.setstate(state["rng"]["python"])
+        np.random.set_state(tuple(state["rng"]["numpy"]))
+        py = state["rng"]["python"]
+        random.setstate((py[0], tuple(py[1]), py[2]))
         for hook, hs in zip(self.hooks, state.get("hooks", [])):
             if hs is not None and hasattr(hook, "load_state_dict"):
                 hook.load_state_dict(hs)
@@ -374,31 +460,65 @@ class GoalDDPGTrainer:
             set_env_rng_state(self.eval_env, state["eval_env_rng"])
 
     def save_checkpoint(self, path: str | Path) -> Path:
-        """Writes the trainer state and the replay buffer under ``path`` atomically."""
+        """Writes a new checkpoint generation of the trainer state and the replay buffer's
+        filled rows under the run folder ``path`` (or its ``checkpoint`` pointer) and
+        returns it. Crash-safe: the generation is complete and synced before the pointer
+        ``path/checkpoint`` switches to it; the previous good generation is kept (see
+        :mod:`torchrl_hcg.trainers.checkpoint`). Refuses to write non-finite weights.
+        """
         path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-        torch.save(self.state_dict(), tmp / "trainer.pt")
-        self.replay_buffer.dumps(tmp / "replay_buffer")
-        old = path.with_name(path.name + ".old")
-        if path.exists():
-            path.rename(old)
-        tmp.rename(path)
-        if old.exists():
-            shutil.rmtree(old)
-        logger.info("checkpoint written to %s (epoch %d)", path, self.counters.epoch)
-        return path
+        run_dir = path.parent if path.name in ("checkpoint", "checkpoints") else path
+        bad = non_finite_tensors(self.loss.state_dict())
+        if bad:
+            raise NonFiniteError(
+                f"Non-finite parameters {bad[:5]} at epoch {self.counters.epoch}: no checkpoint written, "
+                "the last one is kept."
+            )
+
+        def write(gen: Path) -> None:
+            save_state(self.state_dict(), gen / "trainer.pt")
+            dump_replay_buffer(self.replay_buffer, gen / "replay_buffer")
+
+        info = {"epoch": self.counters.epoch, "env_steps": self.counters.env_steps, "episodes": self.counters.episodes}
+        gen = CheckpointDir(run_dir).save(write, info, keep=getattr(self, "_checkpoint_generation", None))
+        self._checkpoint_generation = gen
+        logger.info("checkpoint %s written (epoch %d)", gen, self.counters.epoch)
+        return gen
 
     def load_checkpoint(self, path: str | Path) -> None:
+        """Restores the trainer and its replay buffer from the run folder ``path`` (or its
+        ``checkpoint`` pointer, or one generation folder). The pointer's generation is
+        checked against its manifest (sizes, checksums) and for finite weights; a damaged
+        one is skipped with a warning for the newest older one that passes. Only JSON,
+        memmaps and ``weights_only`` tensors are read: no code runs from the files.
+
+        Raises:
+            FileNotFoundError: no checkpoint.
+            ~torchrl_hcg.trainers.checkpoint.CheckpointError: every generation is damaged, or
+                the checkpoint is of the old pickle format.
+        """
         path = Path(path)
-        if (path / "checkpoint").is_dir():
-            path = path / "checkpoint"
-        if not (path / "trainer.pt").exists():
-            raise FileNotFoundError(f"No checkpoint at {path}: expected {path / 'trainer.pt'}.")
-        self.replay_buffer.loads(path / "replay_buffer")
-        self.load_state_dict(torch.load(path / "trainer.pt", weights_only=False))
+        states: dict[Path, dict] = {}
+
+        def check(gen: Path) -> None:
+            state = load_state(gen / "trainer.pt")
+            if not isinstance(state, dict) or "loss" not in state or "counters" not in state:
+                raise CorruptCheckpointError(f"{gen / 'trainer.pt'} is not a trainer state")
+            bad = non_finite_tensors(state["loss"])
+            if bad:
+                raise CorruptCheckpointError(f"{gen / 'trainer.pt'} holds non-finite weights {bad[:5]}")
+            load_replay_buffer(self.replay_buffer, gen / "replay_buffer")  # fully rewritten by a fallback
+            states[gen] = state
+
+        if (path / "MANIFEST.json").exists() and not path.is_symlink():  # one generation, as named
+            verify_generation(path)
+            check(path)
+            gen = path
+        else:
+            run_dir = path.parent if path.name in ("checkpoint", "checkpoints") else path
+            gen, _ = CheckpointDir(run_dir).find(check)
+        self.load_state_dict(states[gen])
+        self._checkpoint_generation = gen
         if self.seed is not None and hasattr(self.collector, "set_seed"):
             new_seed = resume_seed(self.seed, self.counters.episodes)
             self.collector.set_seed(new_seed)
@@ -407,4 +527,4 @@ class GoalDDPGTrainer:
             self._iter = None
             logger.info("training envs reseeded with %d (seed %d, %d episodes so far)", new_seed, self.seed,
                         self.counters.episodes)
-        logger.info("resumed from %s at epoch %d, %d env steps", path, self.counters.epoch, self.counters.env_steps)
+        logger.info("resumed from %s at epoch %d, %d env steps", gen, self.counters.epoch, self.counters.env_steps)

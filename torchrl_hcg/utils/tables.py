@@ -7,7 +7,7 @@ import numpy as np
 
 from torchrl_hcg.utils.plotting import curve_stats
 
-__all__ = ["budget_table", "window_table"]
+__all__ = ["budget_table", "interval_table_rows", "seed_scores", "window_table"]
 
 
 def _reached(rows: Sequence[dict], budget: float, x: str, y: str) -> bool:
@@ -110,4 +110,98 @@ def window_table(
         per_seed = ", ".join("–" if m is None else f"{m:.2f}" for m in means)
         summary = f"{np.mean(used):.2f} ± {np.std(used):.2f}" if used else "–"
         lines.append(f"| {task} | {method} | {len(used)}/{len(seeds)} | {per_seed} | {summary} |")
+    return lines
+
+
+def seed_scores(
+    seeds: Sequence[Sequence[dict]],
+    *,
+    budget: float,
+    window: tuple[float, float] | None = None,
+    x: str = "env_steps",
+    y: str = "eval/success_rate",
+) -> dict[str, np.ndarray]:
+    """Per-seed scores of one ``(task, method)`` for interval estimates, over the seeds that
+    reached ``budget``: ``success`` at the budget's evaluation, ``auc`` (the mean of the
+    seed's curve over evaluations ``<= budget``, the area divided by its length), and with
+    ``window=(lo, hi)`` the seed's mean over ``lo < x <= hi``.
+
+    Examples:
+        >>> rows = lambda *v: [{"env_steps": 1000 * (i + 1), "eval/success_rate": s} for i, s in enumerate(v)]
+        >>> seeds = [rows(0.0, 0.4, 0.8), rows(0.2, 0.6), rows(0.2, 0.2, 0.2)]
+        >>> out = seed_scores(seeds, budget=3000, window=(1000, 3000))
+        >>> {k: v.round(2).tolist() for k, v in out.items()}
+        {'success': [0.8, 0.2], 'auc': [0.4, 0.2], 'window': [0.6, 0.2]}
+    """
+    success, auc, win = [], [], []
+    for rows in seeds:
+        pts = [(r[x], r[y]) for r in rows if r.get(y) is not None and r[x] <= budget]
+        if not pts or not _reached(rows, budget, x, y):
+            continue
+        at = [v for s, v in pts if s == budget]
+        success.append(at[0] if at else pts[-1][1])
+        auc.append(float(np.mean([v for _, v in pts])))
+        if window is not None:
+            lo, hi = window
+            win.append(float(np.mean([v for s, v in pts if lo < s <= hi] or [np.nan])))
+    out = {"success": np.array(success), "auc": np.array(auc)}
+    if window is not None:
+        out["window"] = np.array(win)
+    return out
+
+
+def interval_table_rows(
+    runs: Mapping[tuple[str, str], Sequence[Sequence[dict]]],
+    budget: float,
+    *,
+    window: tuple[float, float] | None = None,
+    reference: str | None = "her",
+    reps: int = 2000,
+    x: str = "env_steps",
+    y: str = "eval/success_rate",
+) -> list[str]:
+    """Markdown rows: per ``(task, method)``, the IQM over seeds with a 95 % stratified
+    bootstrap interval of the success at ``budget``, of the AUC to ``budget`` and (with
+    ``window``) of the window mean, and ``P(method > reference)`` on the AUC with its
+    interval (:mod:`torchrl_hcg.utils.stats`). Seeds that did not reach ``budget`` are left
+    out; the seeds column counts those used.
+
+    Examples:
+        >>> rows = lambda *v: [{"env_steps": 1000 * (i + 1), "eval/success_rate": s} for i, s in enumerate(v)]
+        >>> runs = {("T", "her"): [rows(0.0, 0.2), rows(0.0, 0.4)], ("T", "hcg"): [rows(0.4, 0.8), rows(0.6, 1.0)]}
+        >>> for line in interval_table_rows(runs, 2000, reps=100): print(line)
+        | task | method | seeds | success at 2k, IQM [95% CI] | AUC to 2k, IQM [95% CI] | P(AUC > her) [95% CI] |
+        |---|---|---|---|---|---|
+        | T | hcg | 2 | 0.90 [0.80, 1.00] | 0.70 [0.60, 0.80] | 1.00 [1.00, 1.00] |
+        | T | her | 2 | 0.30 [0.20, 0.40] | 0.15 [0.10, 0.20] | – |
+    """  # noqa: E501 (a doctest output row)
+    from torchrl_hcg.utils.stats import iqm, probability_of_improvement_ci, stratified_bootstrap_ci
+
+    b = f"{budget / 1000:g}k"
+    cols = [f"success at {b}, IQM [95% CI]", f"AUC to {b}, IQM [95% CI]"]
+    if window is not None:
+        cols.append(f"mean over ({window[0] / 1000:g}k, {window[1] / 1000:g}k], IQM [95% CI]")
+    cols.append(f"P(AUC > {reference}) [95% CI]" if reference else "")
+    cols = [c for c in cols if c]
+    lines = ["| task | method | seeds | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+    scores = {k: seed_scores(v, budget=budget, window=window, x=x, y=y) for k, v in runs.items()}
+
+    def cell(a: np.ndarray) -> str:
+        if a.size == 0:
+            return "–"
+        point, lo, hi = stratified_bootstrap_ci(a, iqm, reps=reps)
+        return f"{point:.2f} [{lo:.2f}, {hi:.2f}]"
+
+    for (task, method), sc in sorted(scores.items()):
+        cells = [cell(sc["success"]), cell(sc["auc"])]
+        if window is not None:
+            cells.append(cell(sc["window"]))
+        if reference:
+            ref = scores.get((task, reference))
+            if method == reference or ref is None or ref["auc"].size == 0 or sc["auc"].size == 0:
+                cells.append("–")
+            else:
+                p, lo, hi = probability_of_improvement_ci(sc["auc"], ref["auc"], reps=reps)
+                cells.append(f"{p:.2f} [{lo:.2f}, {hi:.2f}]")
+        lines.append(f"| {task} | {method} | {sc['auc'].size} | " + " | ".join(cells) + " |")
     return lines

@@ -1,0 +1,149 @@
+"""HCGUpdater keeps the HCG index and curriculum current from a buffer, without a trainer;
+HCGHook is a thin adapter over it (and works without a loss)."""
+from types import SimpleNamespace
+
+import pytest
+import torch
+from helpers import coded_episodes, l2_reward
+from torchrl.envs import Compose
+
+from torchrl_hcg.data import (
+    HCGSampler,
+    HCGUpdater,
+    HERRelabel,
+    NeighbourIndex,
+    RelativeGoal,
+    ReplayNeighbourIndex,
+    ValidityLoss,
+    make_episode_buffer,
+)
+from torchrl_hcg.modules import GoalNormalizer
+from torchrl_hcg.trainers.hcg import HCGHook
+
+T = 10
+
+
+class CountingLoss:
+    """Every indexed point is valid; counts the cache drops."""
+
+    def __init__(self):
+        self.invalidations = 0
+        self.validity_calls = 0
+
+    def validity(self, points, exclude=None):
+        self.validity_calls += 1
+        return torch.ones(points.shape[0], dtype=torch.bool)
+
+    def invalidate_cache(self):
+        self.invalidations += 1
+
+
+def _episodes(n, start=0):
+    eps = coded_episodes(range(start, start + n), T)
+    eps["achieved_goal"] = eps["achieved_goal"] + 0.1 * torch.randn(n, T, 2)
+    eps["next", "achieved_goal"] = eps["next", "achieved_goal"] + 0.1 * torch.randn(n, T, 2)
+    return eps
+
+
+def _parts(seed=0):
+    torch.manual_seed(seed)
+    index = ReplayNeighbourIndex(GoalNormalizer(2, 2), NeighbourIndex(num_clusters=4, radius=10.0, seed=0),
+                                 generator=torch.Generator().manual_seed(1))
+    sampler = HCGSampler(index, num_candidates=4)
+    rb = make_episode_buffer(400, T, sampler=sampler, batch_size=64,
+                             transform=Compose(HERRelabel(l2_reward(), sampler=sampler), RelativeGoal()),
+                             generator=torch.Generator().manual_seed(seed))
+    return rb, sampler, index
+
+
+def test_schedules_follow_rebuild_every_and_curriculum_every():
+    rb, sampler, index = _parts()
+    loss = CountingLoss()
+    assert isinstance(loss, ValidityLoss)
+    hcg = HCGUpdater(rb, loss, rebuild_every=6, curriculum_every=3, validity_points=64, min_valid=1,
+                     generator=torch.Generator().manual_seed(2))
+    assert hcg.sampler is sampler and hcg.index is index  # found through the buffer
+    versions = []
+    for i in range(5):  # 2 episodes per extend: the first builds (empty index), then every 6 episodes
+        eps = _episodes(2, 2 * i)
+        rb.extend(eps)
+        hcg.after_extend(eps)
+        versions.append(index.version)
+    assert versions == [1, 1, 1, 2, 2]
+    assert loss.invalidations == 2  # one per rebuild
+    fitted = []
+    for _ in range(7):
+        rb.sample()
+        hcg.after_update()
+        fitted.append(sampler.curriculum.num_updates)
+    assert fitted == [0, 0, 1, 1, 1, 2, 2]
+    assert loss.invalidations == 2 + 7 and loss.validity_calls == 2
+    m = hcg.metrics()
+    assert m["hcg/valid_fraction"] == 1.0 and m["hcg/index_points"] == index.num_points
+    assert {"hcg/entropy_p_he", "hcg/entropy_p_skewed", "hcg/entropy_p_ve"} <= set(m)
+
+
+def test_updater_without_loss_or_sampler():
+    rb, sampler, index = _parts()
+    hcg = HCGUpdater(rb, None, rebuild_every=2, curriculum_every=1, min_valid=1)
+    eps = _episodes(4)
+    rb.extend(eps)
+    hcg.after_extend(4)
+    rb.sample()
+    hcg.after_update()  # no loss: every evaluated indexed point counts as valid
+    assert sampler.curriculum.is_fitted and "hcg/valid_fraction" not in hcg.metrics()
+    bare = HCGUpdater(None, index=index)  # curriculum-free ablation: only the index is kept
+    with pytest.raises(RuntimeError, match="no replay buffer"):
+        bare.rebuild()
+    bare.bind(rb)
+    bare.after_update()
+    bare.rebuild()
+    with pytest.raises(ValueError, match="needs an index"):
+        HCGUpdater(None)
+
+
+def test_hook_accepts_no_loss_and_drives_the_updater():
+    rb, sampler, index = _parts()
+    hook = HCGHook(index, sampler, None, rebuild_every=2, curriculum_every=1, min_valid=1)
+    trainer = SimpleNamespace(replay_buffer=rb)
+    eps = _episodes(4)
+    rb.extend(eps)
+    hook.after_extend(trainer, eps)  # used to crash: loss.invalidate_cache() on None
+    rb.sample()
+    hook.after_cycle(trainer)
+    assert sampler.curriculum.is_fitted and hook.index.num_points > 0
+    hook.min_valid = 7
+    assert hook.updater.min_valid == 7
+    state = hook.state_dict()
+    assert state == {"episodes_since": 0, "cycles": 1, "stats": hook.metrics()}
+    hook.load_state_dict(state)
+    assert hook.updater.episodes_since == hook.rebuild_every  # rebuild at the next extend
+
+
+def test_hook_and_updater_draw_the_same():
+    curricula = []
+    for via_hook in (False, True):
+        rb, sampler, index = _parts(seed=3)
+        kwargs = dict(rebuild_every=4, curriculum_every=2, validity_points=32, min_valid=1,
+                      generator=torch.Generator().manual_seed(5))
+        loss = CountingLoss()
+        if via_hook:
+            hook = HCGHook(index, sampler, loss, **kwargs)
+            trainer = SimpleNamespace(replay_buffer=rb)
+            def extend(e, hook=hook, trainer=trainer):
+                hook.after_extend(trainer, e)
+
+            def update(hook=hook, trainer=trainer):
+                hook.after_cycle(trainer)
+        else:
+            hcg = HCGUpdater(rb, loss, **kwargs)
+            extend, update = hcg.after_extend, hcg.after_update
+        torch.manual_seed(7)
+        for i in range(4):
+            eps = _episodes(2, 2 * i)
+            rb.extend(eps)
+            extend(eps)
+            rb.sample()
+            update()
+        curricula.append((sampler.curriculum.loc.clone(), sampler.curriculum.cluster_weights.clone()))
+    assert torch.equal(curricula[0][0], curricula[1][0]) and torch.equal(curricula[0][1], curricula[1][1])
