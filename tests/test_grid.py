@@ -144,3 +144,22 @@ def test_grid_status_estimates_minutes_left(tmp_path):
     variant = plan_grid(tmp_path, ["A"], ["her"], [0], vary={"trainer.x": ["1"]})
     assert [r.method for r in variant] == ["her", "her,trainer.x=1"]
     assert grid_status(variant)[2].split()[-1] == "60*"  # the variant goes by its base method
+
+
+def test_export_leaves_no_machine_path(tmp_path, monkeypatch):
+    import json
+
+    from torchrl_hcg.utils.grid import export_runs, plan_grid
+
+    monkeypatch.chdir(tmp_path)
+    (run,) = plan_grid(tmp_path / "runs" / "g", ["T"], ["her"], [0])
+    run.run_dir.mkdir(parents=True)
+    cmd = [str(tmp_path / ".venv/bin/python"), "/elsewhere/frozen/recipes/ddpg_hcg.py", f"logger.run_dir={run.run_dir}"]
+    (run.run_dir / "DONE.json").write_text(json.dumps({"command": cmd, "seconds": 1.0}))
+    (run.run_dir / "config.yaml").write_text(f"resume: {run.run_dir}\nlogger:\n  run_dir: {run.run_dir}\n")
+    (run.run_dir / "metrics.jsonl").write_text("{}\n")
+    (out,) = export_runs([run], tmp_path / "docs" / "runs")
+    done = json.loads((out / "DONE.json").read_text())
+    assert done["command"] == [".venv/bin/python", "recipes/ddpg_hcg.py", "logger.run_dir=runs/g/T/her/seed0"]
+    assert (out / "config.yaml").read_text() == "resume: runs/g/T/her/seed0\nlogger:\n  run_dir: runs/g/T/her/seed0\n"
+    assert str(tmp_path) not in (out / "config.yaml").read_text() + (out / "DONE.json").read_text()

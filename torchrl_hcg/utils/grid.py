@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -210,6 +211,41 @@ def run_command(run: GridRun, recipe: str | os.PathLike, overrides: Sequence[str
     return cmd + [*overrides, "logger.progress=false"]
 
 
+_ABS_PATH = re.compile(r"(?<![\w.~])/(?:[\w.,=+@-]+/)*[\w.,=+@-]+")
+#: folders a project-relative path starts with, to cut a path of another checkout at
+_ANCHORS = ("recipes", "runs", ".venv", "docs", "benchmarks", "multirun", "outputs")
+
+
+def portable_paths(text: str, root: str | os.PathLike | None = None) -> str:
+    """``text`` with every absolute path made machine-independent: relative to ``root`` (the
+    current directory by default) when under it, else cut at its last project folder
+    (``recipes/``, ``runs/``, ``.venv/``, ...) when it has one (a frozen clone elsewhere),
+    else reduced to its last two parts. Committed run folders carry no path of the machine.
+
+    Examples:
+        >>> portable_paths("run_dir: /home/u/proj/runs/g/T/her/seed0", root="/home/u/proj")
+        'run_dir: runs/g/T/her/seed0'
+        >>> cmd = '["/home/u/proj/.venv/bin/python", "/tmp/src/recipes/ddpg_hcg.py", "seed=0"]'
+        >>> portable_paths(cmd, "/home/u/proj")
+        '[".venv/bin/python", "recipes/ddpg_hcg.py", "seed=0"]'
+    """
+    base = Path(root if root is not None else os.getcwd()).resolve()
+
+    def fix(match: re.Match) -> str:
+        path = Path(match.group(0))
+        try:
+            return path.relative_to(base).as_posix()
+        except ValueError:
+            pass
+        parts = path.parts
+        for i in range(len(parts) - 1, 0, -1):
+            if parts[i] in _ANCHORS:
+                return Path(*parts[i:]).as_posix()
+        return Path(*parts[-2:]).as_posix() if len(parts) > 2 else path.name
+
+    return _ABS_PATH.sub(fix, text)
+
+
 def export_runs(runs: Sequence[GridRun], dest: str | os.PathLike) -> list[Path]:
     """Copies the small files of every finished run (``EXPORT_FILES``: metrics, resolved
     config, ``DONE.json`` with the command and seconds) into ``dest/<task>/<method>/seed<k>``,
@@ -241,6 +277,8 @@ def export_runs(runs: Sequence[GridRun], dest: str | os.PathLike) -> list[Path]:
         for name in EXPORT_FILES:
             if (run.run_dir / name).exists():
                 shutil.copy2(run.run_dir / name, out / name)
+                if name in ("config.yaml", DONE):  # commands and run folders: no machine paths
+                    (out / name).write_text(portable_paths((out / name).read_text()))
         written.append(out)
     return written
 

@@ -80,5 +80,5 @@ logger:
   - csv
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: /work/main/runs/ablation_reach/FetchReach-v4/hcg,hcg.lipschitz=20/seed2
+  run_dir: runs/ablation_reach/FetchReach-v4/hcg,hcg.lipschitz=20/seed2
   progress: false

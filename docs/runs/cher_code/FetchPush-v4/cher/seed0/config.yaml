@@ -81,5 +81,5 @@ logger:
   - wandb
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: /work/main/runs/cher_code/FetchPush-v4/cher/seed0
+  run_dir: runs/cher_code/FetchPush-v4/cher/seed0
   progress: false

@@ -81,5 +81,5 @@ logger:
   - wandb
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: /work/main/runs/results_w2/FetchPickAndPlace-v4/cher/seed1
+  run_dir: runs/results_w2/FetchPickAndPlace-v4/cher/seed1
   progress: false

@@ -1,7 +1,7 @@
 seed: 0
 device: cpu
 threads: 1
-resume: /work/main/runs/results_w2/FetchPush-v4/cher/seed0
+resume: runs/results_w2/FetchPush-v4/cher/seed0
 env:
   name: FetchPush-v4
   num_workers: 2
@@ -81,5 +81,5 @@ logger:
   - wandb
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: /work/main/runs/results_w2/FetchPush-v4/cher/seed0
+  run_dir: runs/results_w2/FetchPush-v4/cher/seed0
   progress: false

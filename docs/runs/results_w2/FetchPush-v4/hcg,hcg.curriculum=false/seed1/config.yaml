@@ -1,7 +1,7 @@
 seed: 1
 device: cpu
 threads: 1
-resume: /work/main/runs/results_w2/FetchPush-v4/hcg,hcg.curriculum=false/seed1
+resume: runs/results_w2/FetchPush-v4/hcg,hcg.curriculum=false/seed1
 env:
   name: FetchPush-v4
   num_workers: 2
@@ -81,5 +81,5 @@ logger:
   - wandb
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: /work/main/runs/results_w2/FetchPush-v4/hcg,hcg.curriculum=false/seed1
+  run_dir: runs/results_w2/FetchPush-v4/hcg,hcg.curriculum=false/seed1
   progress: false

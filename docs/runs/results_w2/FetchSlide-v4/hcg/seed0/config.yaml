@@ -78,5 +78,5 @@ logger:
   - wandb
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: /work/main/runs/results_w2/FetchSlide-v4/hcg/seed0
+  run_dir: runs/results_w2/FetchSlide-v4/hcg/seed0
   progress: false

@@ -81,5 +81,5 @@ logger:
   - wandb
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: /work/main/runs/results_w2/FetchSlide-v4/her/seed2
+  run_dir: runs/results_w2/FetchSlide-v4/her/seed2
   progress: false
