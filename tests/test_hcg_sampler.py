@@ -236,16 +236,21 @@ def test_pool_sir_keeps_each_candidate_with_its_hand_computed_weight():
     B = 20_000
     (ep, t), info = sampler.sample(rb.storage, B)
     goals, mask = info["her_goal"], info["her_mask"]
-    # kept: the original or one of the 4 stored desired goals (weight 1.8 each), or one of the
-    # 8 future and 4 stored achieved goals (0.2 each): P(relabelled) = 2.4 / (9 + 2.4)
-    expected = 0.2 * (F + S // 2) / (1.8 * (1 + S // 2) + 0.2 * (F + S // 2))
+    # the original candidate carries the prior w = (1 - 0.8) * (C - 1) / 0.8 = 4 (C = 1 + 8 + 8),
+    # so that with flat weights it is kept as often as HER keeps it (0.2). Kept: the original
+    # (1.8 * 4 = 7.2) or one of the 4 stored desired goals (1.8 each), all equal to it here, or one
+    # of the 8 future and 4 stored achieved goals (0.2 each): P(relabelled) = 2.4 / (7.2 + 7.2 + 2.4)
+    prior = (1 - sampler.relabel_prob) * (1 + F + S - 1) / sampler.relabel_prob
+    assert prior == pytest.approx(4.0)
+    total = 1.8 * prior + 1.8 * (S // 2) + 0.2 * (F + S // 2)
+    expected = 0.2 * (F + S // 2) / total
     assert abs(mask.float().mean().item() - expected) < 0.015
     original = rb.storage._storage["desired_goal"][ep, t]
     assert torch.equal(mask, (goals != original).any(-1))
     shares = sampler.source_fractions
-    assert abs(shares["original"] - 1.8 / 11.4) < 0.015
-    assert abs(shares["stored_desired"] - 4 * 1.8 / 11.4) < 0.015
-    assert abs(shares["future"] - 8 * 0.2 / 11.4) < 0.015
+    assert abs(shares["original"] - 1.8 * prior / total) < 0.015
+    assert abs(shares["stored_desired"] - 4 * 1.8 / total) < 0.015
+    assert abs(shares["future"] - 8 * 0.2 / total) < 0.015
     assert abs(sum(shares.values()) - 1) < 1e-9
 
 

@@ -236,11 +236,23 @@ class HCGSampler(HERSampler):
         ag = read_storage(storage, self.state_goal_key, (ep, t))
         feat = self.index.goal_feature(cand, ag.unsqueeze(1).expand_as(cand))
         logw = self.log_weights(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
+        # the original goal's prior: with flat curriculum weights it is kept with probability
+        # 1 - relabel_prob (0.2 for replay_k 4; 0.5 for replay_k 1, the paper's transitions
+        # stored "twice"), as in HER, instead of 1/C
+        logw[:, 0] = logw[:, 0] + self._original_log_prior(C)
         weights = torch.softmax(logw.double(), -1).float()
         choice = torch.multinomial(weights, 1, generator=self._generator()).squeeze(-1)
         goals = cand[torch.arange(B), choice]
         mask = (goals != cand[:, 0]).any(-1)
         return goals, mask, self.pool_sources()[choice]
+
+    def _original_log_prior(self, num_candidates: int) -> float:
+        """``log w`` of the original-goal candidate among ``num_candidates``: with the others at
+        weight 1, ``w / (w + C - 1) = 1 - relabel_prob`` (``-inf`` when every goal is relabelled)."""
+        keep = 1.0 - self.relabel_prob
+        if keep <= 0.0:
+            return -math.inf
+        return math.log(keep * (num_candidates - 1) / max(self.relabel_prob, 1e-12))
 
     @property
     def source_fractions(self) -> dict[str, float]:
