@@ -113,10 +113,12 @@ def test_bound_switch_off_and_cache():
     assert info["hcg/unfamiliar_fraction"].item() == 1.0  # still measured
     q_pi, q_a = loss.neighbour_values(torch.tensor([0, 1]))
     assert q_pi.tolist() == [-2.5, -1.5] and q_a.tolist() == [-1.5, -2.5]
-    assert bool(loss._cache_ok[:2].all()) and not bool(loss._cache_ok[2])
+    cached = loss.value_estimator.cached
+    assert bool(cached[:2].all()) and not bool(cached[2])
     loss.invalidate_cache()
     loss.neighbour_values(torch.tensor([2]))
-    assert bool(loss._cache_ok[2]) and not bool(loss._cache_ok[0])
+    cached = loss.value_estimator.cached
+    assert bool(cached[2]) and not bool(cached[0])
 
 
 def test_target_is_clipped_after_bound():
@@ -210,3 +212,40 @@ def test_bad_familiarity_settings():
         _loss(eps2=1.0, lipschitz=1.0, familiarity="lipshitz")
     with pytest.raises(ValueError, match="min_neighbours must be an integer >= 1, got 0"):
         _loss(eps2=1.0, lipschitz=1.0, min_neighbours=0)
+
+
+def test_the_eq6_target_is_the_loss_s_value_estimator():
+    from torchrl.objectives import ValueEstimators
+
+    from torchrl_hcg.objectives import HCGValueEstimator
+
+    loss = _loss(eps2=3.0, lipschitz=2.0)
+    est = loss.value_estimator
+    assert isinstance(est, HCGValueEstimator) and est.index is loss.index and loss.hcg_estimator is est
+    td = _batch([2.0, 4.0])
+    q_next = torch.tensor([[-2.0], [-4.0]])  # Q'(s', pi'(s')) of the two next states
+    assert est.value_estimate(td, next_value=q_next).squeeze(-1).tolist() == pytest.approx([-3.25, -4.6])
+    assert est.diagnostics()["hcg/replaced_fraction"].item() == 0.5
+    # the settings live on the estimator; the loss reads and writes them there
+    loss.eps2 = 1.0
+    assert est.eps2 == 1.0 and loss.value_target(_batch([2.0]))[0].tolist() == pytest.approx([-2.8])
+    loss.eps2 = 3.0
+    # a new gamma rebuilds the estimator with the same HCG settings
+    loss.make_value_estimator(gamma=0.8)
+    assert loss.value_estimator is not est and loss.eps2 == 3.0 and loss.lipschitz == 2.0 and loss.gamma == 0.8
+    assert loss.value_target(_batch([2.0]))[0].tolist() == pytest.approx([-1 + 0.8 * -2.5])
+    # another estimator makes it a plain (here unclipped) TD(0) loss; the HCG settings are then refused
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=GAMMA)
+    assert loss.value_target(_batch([2.0]))[0].tolist() == pytest.approx([-2.8])
+    with pytest.raises(TypeError, match="not an HCGValueEstimator"):
+        loss.eps2 = 1.0
+    loss.invalidate_cache()  # a no-op, so HCGUpdater still drives the loss
+    loss.make_value_estimator()
+    assert isinstance(loss.value_estimator, HCGValueEstimator) and loss.eps2 == 3.0
+
+
+def test_hcg_estimator_state_dict_is_only_gamma():
+    # checkpoints keep their keys: the estimator holds no tensor state but TorchRL's gamma buffer
+    loss = _loss(eps2=3.0, lipschitz=2.0)
+    loss.value_target(_batch([2.0]))
+    assert [k for k in loss.state_dict() if k.startswith("_value_estimator")] == ["_value_estimator.gamma"]

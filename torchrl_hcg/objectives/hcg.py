@@ -8,16 +8,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from torchrl_hcg.objectives.bounds import (
-    FAMILIARITY_RULES,
-    check_bound_mode,
-    hcg_next_value,
-    likelihood,
-    lipschitz_bound,
-    lipschitz_violation,
-    unfamiliar,
-)
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
+from torchrl_hcg.objectives.value import HCGValueEstimator
 
 if TYPE_CHECKING:  # the data package imports objectives.bounds
     from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
@@ -61,7 +53,8 @@ def resolve_neighbour_dtype(name: str) -> torch.dtype:
 
 
 class HCGDDPGLoss(GoalDDPGLoss):
-    """:class:`~torchrl_hcg.objectives.GoalDDPGLoss` whose bootstrap value is Eq. 6.
+    """:class:`~torchrl_hcg.objectives.GoalDDPGLoss` whose value estimator is Eq. 6
+    (:class:`~torchrl_hcg.objectives.value.HCGValueEstimator`).
 
     For each next state ``(s_{t+1}, g̃)`` of the batch, its neighbours ``(s^i, g̃^i, a^i)``
     within ``ε1`` are taken from the index, and with the *target* networks:
@@ -76,9 +69,13 @@ class HCGDDPGLoss(GoalDDPGLoss):
     ("in practice it takes g instead of g̃"); the neighbour search uses g̃.
 
     Values at indexed points depend only on the target networks, which move once per
-    cycle: they are cached per indexed point and recomputed after
+    cycle: the estimator caches them per indexed point and recomputes them after
     :meth:`invalidate_cache` (call it after each target update; the trainer's
-    :class:`~torchrl_hcg.trainers.HCGHook` does) or an index rebuild.
+    :class:`~torchrl_hcg.trainers.HCGHook` and :class:`~torchrl_hcg.data.HCGUpdater` do) or an
+    index rebuild. The HCG settings (``index``, ``lipschitz``, ``eps2``, ``bound_mode``,
+    ``familiarity``, ``min_neighbours``, ``use_bound``) are the estimator's; the loss reads
+    and writes them there. ``make_value_estimator(gamma=...)`` rebuilds it with the same
+    settings; another estimator type makes the loss a plain DDPG loss.
 
     Args:
         actor_network, value_network: as for :class:`~torchrl_hcg.objectives.GoalDDPGLoss`.
@@ -118,7 +115,11 @@ class HCGDDPGLoss(GoalDDPGLoss):
         ...     "terminated": torch.zeros(3, 1, dtype=torch.bool)}}, [3])
         >>> float(loss(td)["hcg/replaced_fraction"])  # empty index: no neighbours, usual target
         0.0
+        >>> type(loss.value_estimator).__name__
+        'HCGValueEstimator'
     """
+
+    default_value_estimator = HCGValueEstimator
 
     def __init__(
         self,
@@ -135,34 +136,42 @@ class HCGDDPGLoss(GoalDDPGLoss):
         neighbour_dtype: torch.dtype = torch.float32,
         **kwargs,
     ) -> None:
-        super().__init__(actor_network, value_network, **kwargs)
-        if lipschitz < 0:
-            raise ValueError(f"lipschitz (L) must be >= 0, got {lipschitz}.")
-        if eps2 < 0:
-            raise ValueError(f"eps2 must be >= 0, got {eps2}.")
         if neighbour_dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"neighbour_dtype must be torch.float32 or torch.bfloat16, got {neighbour_dtype}.")
-        self.__dict__["index"] = index
-        self.lipschitz = float(lipschitz)
-        self.eps2 = float(eps2)
-        self.bound_mode = check_bound_mode(bound_mode, "bound_mode")
-        if familiarity not in FAMILIARITY_RULES:
-            raise ValueError(f"familiarity must be one of {list(FAMILIARITY_RULES)}, got {familiarity!r}.")
-        if not isinstance(min_neighbours, int) or isinstance(min_neighbours, bool) or min_neighbours < 1:
-            raise ValueError(f"min_neighbours must be an integer >= 1, got {min_neighbours!r}.")
-        self.familiarity = familiarity
-        self.min_neighbours = min_neighbours
-        self.use_bound = use_bound
+        self._hcg_init = {"index": index, "lipschitz": lipschitz, "eps2": eps2, "bound_mode": bound_mode,
+                          "familiarity": familiarity, "min_neighbours": min_neighbours, "use_bound": use_bound}
+        super().__init__(actor_network, value_network, **kwargs)
         self.neighbour_dtype = neighbour_dtype
-        self._cache_version = -1
-        self._cache_q_pi: torch.Tensor | None = None
-        self._cache_q_a: torch.Tensor | None = None
-        self._cache_ok: torch.Tensor | None = None
+
+    def __setattr__(self, name: str, value) -> None:
+        if name in HCG_SETTINGS:  # kept on the estimator (a TypeError if it is not an HCGValueEstimator)
+            setattr(self.hcg_estimator, name, value)
+            return
+        super().__setattr__(name, value)
+
+    def _value_estimator_kwargs(self, value_type: type) -> dict:
+        kwargs = super()._value_estimator_kwargs(value_type)
+        if issubclass(value_type, HCGValueEstimator):
+            current = self._value_estimator
+            settings = current.hcg_settings() if isinstance(current, HCGValueEstimator) else dict(self._hcg_init)
+            kwargs.update(settings, target_values=self.target_values)
+        return kwargs
+
+    @property
+    def hcg_estimator(self) -> HCGValueEstimator:
+        """The Eq. 6 value estimator (raises if :meth:`make_value_estimator` replaced it by another)."""
+        estimator = self.value_estimator
+        if not isinstance(estimator, HCGValueEstimator):
+            raise TypeError(f"The loss's value estimator is a {type(estimator).__name__}, not an HCGValueEstimator: "
+                            "call make_value_estimator() to restore it.")
+        return estimator
 
     # ------------------------------------------------------------------ cache
     def invalidate_cache(self) -> None:
         """Forget cached neighbour values (the target networks moved)."""
-        self._cache_version = -1
+        estimator = self.value_estimator
+        if isinstance(estimator, HCGValueEstimator):
+            estimator.invalidate_cache()
 
     def _autocast(self):
         if self.neighbour_dtype is torch.bfloat16:
@@ -172,8 +181,9 @@ class HCGDDPGLoss(GoalDDPGLoss):
     @torch.no_grad()
     def target_values(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``(Q'(s, g, π'(s, g)), Q'(s, g, a))`` of the points in ``td`` with the target
-        networks, in one batched critic call; the second is ``None`` if ``td`` has no action."""
-        action_key = self.actor_network.out_keys[0]
+        networks, in one batched critic call; the second is ``None`` if ``td`` has no action.
+        The estimator's ``target_values``."""
+        action_key = self.tensor_keys.action
         action = td.get(action_key, None)
         with self._autocast():
             pi = self.call_net("target_actor", td)
@@ -186,95 +196,35 @@ class HCGDDPGLoss(GoalDDPGLoss):
         n = td.shape[0]
         return q[n:], q[:n]
 
-    @torch.no_grad()
     def neighbour_values(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Cached ``(Q'(s^i, g^i, π'(s^i, g^i)), Q'(s^i, g^i, a^i))`` of indexed points ``idx``."""
-        m = self.index.num_points
-        if self._cache_version != self.index.version or self._cache_ok is None or self._cache_ok.numel() != m:
-            self._cache_q_pi = torch.zeros(m)
-            self._cache_q_a = torch.zeros(m)
-            self._cache_ok = torch.zeros(m, dtype=torch.bool)
-            self._cache_version = self.index.version
-        need = idx[~self._cache_ok[idx]].unique()
-        if need.numel():
-            q_pi, q_a = self.target_values(self.index.index.payload[need])
-            self._cache_q_pi[need] = q_pi
-            self._cache_q_a[need] = q_a
-            self._cache_ok[need] = True
-        return self._cache_q_pi[idx], self._cache_q_a[idx]
+        return self.hcg_estimator.neighbour_values(idx)
 
     # ------------------------------------------------------------------ Eq. 6
     @torch.no_grad()
     def bound_terms(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:
-        """The per-transition terms of Eq. 6 for the next states of ``tensordict`` ``[B]``:
-        ``value`` (the bootstrap value used), ``q_policy`` (``Q'(s', g, π'(s', g))``),
-        ``replaced`` (``value`` comes from the bound), ``has_neighbours``, ``F`` (Eq. 4),
-        ``bound`` (Eq. 6's second case) and the neighbours' ``mask`` ``[B, n]``, to see
-        which transitions the bound acts on."""
+        """The per-transition terms of Eq. 6 for the next states of ``tensordict`` ``[B]``
+        (see :meth:`HCGValueEstimator.bound_terms
+        <torchrl_hcg.objectives.value.HCGValueEstimator.bound_terms>`), to see which
+        transitions the bound acts on."""
         nxt = tensordict.get("next")
-        q_policy = self._target_actor_value(nxt)
-        if self.index.is_empty:
-            none = torch.zeros(q_policy.shape, dtype=torch.bool)
-            return {"value": q_policy, "q_policy": q_policy, "replaced": none, "has_neighbours": none,
-                    "F": torch.full_like(q_policy, float("inf")), "bound": torch.full_like(q_policy, float("-inf")),
-                    "mask": none.unsqueeze(-1)}
-        nb = self.index.query(nxt, gather=False)
-        mask, ids, dist = nb["mask"], nb["index"], nb["distance"]
-        q_nb_pi = torch.zeros(mask.shape)
-        q_nb_a = torch.zeros(mask.shape)
-        if mask.any():
-            q_nb_pi[mask], q_nb_a[mask] = self.neighbour_values(ids[mask])
-        has_nb = mask.any(-1)
-        F = likelihood(q_policy, q_nb_pi, mask)
-        bound = lipschitz_bound(q_nb_a, dist, mask, self.lipschitz)
-        flagged = self._unfamiliar(q_policy, q_nb_pi, dist, mask, F)
-        value, replaced = hcg_next_value(q_policy, F, bound, has_nb, self.eps2, self.bound_mode,
-                                         unfamiliar_mask=flagged)
-        if not self.use_bound:
-            value, replaced = q_policy, torch.zeros_like(replaced)
-        return {"value": value, "q_policy": q_policy, "replaced": replaced, "has_neighbours": has_nb,
-                "F": F, "bound": bound, "mask": mask, "unfamiliar": flagged}
+        return self.hcg_estimator.bound_terms(nxt, self._target_actor_value(nxt))
 
-    def _unfamiliar(self, q_self: torch.Tensor, q_nb: torch.Tensor, dist: torch.Tensor, mask: torch.Tensor,
-                    F: torch.Tensor) -> torch.Tensor:
-        """Where the bound applies, by ``familiarity`` and ``min_neighbours``."""
-        if self.familiarity == "lipschitz":
-            dist = dist.masked_fill(~mask, 0.0)  # invalid slots may hold inf; they are masked out anyway
-            violation = lipschitz_violation(q_self, q_nb, dist, mask, self.lipschitz)
-        else:
-            violation = torch.full_like(q_self, -float("inf"))
-        return unfamiliar(F, violation, mask.sum(-1), rule=self.familiarity, eps2=self.eps2,
-                          min_neighbours=self.min_neighbours)
-
-    @torch.no_grad()
-    def next_state_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        terms = self.bound_terms(tensordict)
-        if self.index.is_empty:
-            zero = torch.zeros(())
-            return terms["value"], {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
-        q_policy, F, bound, has_nb, mask = (terms[k] for k in ("q_policy", "F", "bound", "has_neighbours", "mask"))
-        finite_F = F[has_nb & torch.isfinite(F)]
-        info = {
-            "hcg/replaced_fraction": terms["replaced"].float().mean(),
-            "hcg/neighbour_fraction": has_nb.float().mean(),
-            "hcg/mean_neighbours": mask.sum(-1).float().mean(),
-            "hcg/mean_F": finite_F.mean() if finite_F.numel() else torch.tensor(float("nan")),
-            "hcg/unfamiliar_fraction": terms["unfamiliar"].float().mean(),
-            "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else torch.tensor(float("nan")),
-        }
-        return terms["value"], info
-
-    @torch.no_grad()
     def validity(self, points: TensorDictBase, exclude: torch.Tensor | None = None) -> torch.Tensor:
         """Familiar (``F > ε2``, Eq. 4, or Eq. 5 unbroken with ``familiarity="lipschitz"``)
         augmented states ``points`` with at least ``min_neighbours`` indexed neighbours;
         points without neighbours are not valid (their visitation is unexplored)."""
-        q_self, _ = self.target_values(points)
-        nb = self.index.query(points, exclude=exclude, gather=False)
-        mask = nb["mask"]
-        q_nb = torch.zeros(mask.shape)
-        if mask.any():
-            q_nb[mask], _ = self.neighbour_values(nb["index"][mask])
-        F = likelihood(q_self, q_nb, mask)
-        flagged = self._unfamiliar(q_self, q_nb, nb["distance"], mask, F)
-        return (mask.sum(-1) >= self.min_neighbours) & ~flagged
+        return self.hcg_estimator.validity(points, exclude=exclude)
+
+
+#: the HCG settings the loss keeps on its estimator
+HCG_SETTINGS = ("index", "lipschitz", "eps2", "bound_mode", "familiarity", "min_neighbours", "use_bound")
+
+
+def _estimator_setting(name: str) -> property:
+    return property(lambda self: getattr(self.hcg_estimator, name), doc=f"The estimator's ``{name}``.")
+
+
+for _name in HCG_SETTINGS:
+    setattr(HCGDDPGLoss, _name, _estimator_setting(_name))
+del _name

@@ -8,7 +8,7 @@ import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -35,6 +35,85 @@ from torchrl_hcg.trainers.checkpoint import (
 from torchrl_hcg.trainers.finite import NonFiniteError, check_cycle, check_episodes, check_parameters
 
 logger = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------- hooks
+# A trainer hook implements any of the protocols below (each method is optional: a hook
+# has the ones it needs); the trainer calls each method at its point of the loop. A hook
+# with ``state_dict`` must have ``load_state_dict``: what is saved is restored.
+@runtime_checkable
+class AfterExtendHook(Protocol):
+    """Called after each cycle's episodes ``[n, T]`` are stored and the normaliser updated."""
+
+    def after_extend(self, trainer: GoalDDPGTrainer, episodes: TensorDictBase) -> None: ...
+
+
+@runtime_checkable
+class BeforeUpdateHook(Protocol):
+    """Called before each cycle's gradient steps."""
+
+    def before_update(self, trainer: GoalDDPGTrainer) -> None: ...
+
+
+@runtime_checkable
+class AfterCycleHook(Protocol):
+    """Called after each cycle's gradient steps and target update (and the policy sync)."""
+
+    def after_cycle(self, trainer: GoalDDPGTrainer) -> None: ...
+
+
+@runtime_checkable
+class MetricsHook(Protocol):
+    """Adds its metrics to each epoch's logged metrics."""
+
+    def metrics(self) -> dict[str, float]: ...
+
+
+@runtime_checkable
+class StatefulHook(Protocol):
+    """Saved in (``state_dict``: plain data, see
+    :func:`~torchrl_hcg.trainers.checkpoint.save_state`) and restored from
+    (``load_state_dict``) the trainer's checkpoints."""
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+#: what ``GoalDDPGTrainer(hooks=[...])`` takes: objects implementing one or more of these
+#: protocols (e.g. :class:`~torchrl_hcg.trainers.HCGHook`: all five)
+TrainerHook = AfterExtendHook | BeforeUpdateHook | AfterCycleHook | MetricsHook | StatefulHook
+HOOK_PROTOCOLS = (AfterExtendHook, BeforeUpdateHook, AfterCycleHook, MetricsHook, StatefulHook)
+HOOK_METHODS = ("after_extend", "before_update", "after_cycle", "metrics", "state_dict/load_state_dict")
+
+
+def check_hook(hook: Any) -> Any:
+    """Returns ``hook`` if it implements at least one of :data:`HOOK_PROTOCOLS` and, having
+    ``state_dict``, also ``load_state_dict``; raises ``TypeError`` naming what is missing.
+
+    Examples:
+        >>> class Counter:
+        ...     def __init__(self):
+        ...         self.cycles = 0
+        ...     def after_cycle(self, trainer):
+        ...         self.cycles += 1
+        >>> isinstance(check_hook(Counter()), AfterCycleHook)
+        True
+        >>> class SavesOnly:
+        ...     def state_dict(self):
+        ...         return {}
+        >>> check_hook(SavesOnly())
+        Traceback (most recent call last):
+        ...
+        TypeError: Trainer hook SavesOnly has state_dict but no load_state_dict: its state would never be restored.
+    """
+    name = type(hook).__name__
+    if callable(getattr(hook, "state_dict", None)) and not isinstance(hook, StatefulHook):
+        raise TypeError(f"Trainer hook {name} has state_dict but no load_state_dict: its state would never be "
+                        "restored.")
+    if not isinstance(hook, HOOK_PROTOCOLS):
+        raise TypeError(f"Trainer hook {name} implements none of the hook methods ({', '.join(HOOK_METHODS)}).")
+    return hook
 
 
 @dataclass
@@ -183,9 +262,13 @@ class GoalDDPGTrainer:
             envs (see above). ``None`` leaves them as built.
         eval_seed: reseed ``eval_env`` with it before every evaluation (the same episodes
             each time); ``None`` lets its generator run on (and saves it in checkpoints).
-        hooks: objects with optional ``after_extend(trainer, episodes)``,
-            ``before_update(trainer)``, ``after_cycle(trainer)``, ``metrics() -> dict``,
-            ``state_dict``/``load_state_dict`` (e.g. the HCG index and curriculum).
+        hooks: :data:`TrainerHook` objects, each implementing any of
+            :class:`AfterExtendHook` (``after_extend(trainer, episodes)``),
+            :class:`BeforeUpdateHook` (``before_update(trainer)``), :class:`AfterCycleHook`
+            (``after_cycle(trainer)``), :class:`MetricsHook` (``metrics() -> dict``) and
+            :class:`StatefulHook` (``state_dict``/``load_state_dict``, saved in and restored
+            from checkpoints), e.g. :class:`~torchrl_hcg.trainers.HCGHook`; checked by
+            :func:`check_hook`.
         fused: ``torch.optim.Adam(fused=True)``: one kernel per optimiser step (about half
             the step's time on a CPU), equal to the default single-tensor Adam up to
             rounding (not bit-identical). False (default) keeps the single-tensor Adam.
@@ -215,7 +298,7 @@ class GoalDDPGTrainer:
         run_dir: str | Path | None = None,
         on_cycle: Callable[[GoalDDPGTrainer], None] | None = None,
         on_epoch: Callable[[GoalDDPGTrainer, dict], None] | None = None,
-        hooks: list | None = None,
+        hooks: list[TrainerHook] | None = None,
         seed: int | None = None,
         eval_seed: int | None = None,
         fused: bool = False,
@@ -238,7 +321,7 @@ class GoalDDPGTrainer:
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.on_cycle = on_cycle
         self.on_epoch = on_epoch
-        self.hooks = list(hooks or [])
+        self.hooks: list[TrainerHook] = [check_hook(hook) for hook in hooks or []]
         self.seed = seed
         self.eval_seed = eval_seed
         self.counters = Counters()
@@ -279,7 +362,7 @@ class GoalDDPGTrainer:
         self.counters.env_steps += episodes.numel()
         self.counters.episodes += n
         for hook in self.hooks:
-            if hasattr(hook, "after_extend"):
+            if isinstance(hook, AfterExtendHook):
                 hook.after_extend(self, episodes)
         self._train_success = episodes.get(("next", "is_success"))[:, -1].float().mean().item()
         return episodes
@@ -287,7 +370,7 @@ class GoalDDPGTrainer:
     def update(self) -> dict[str, float]:
         """``updates_per_cycle`` gradient steps, then one target-network update."""
         for hook in self.hooks:
-            if hasattr(hook, "before_update"):
+            if isinstance(hook, BeforeUpdateHook):
                 hook.before_update(self)
         outs: list[TensorDictBase] = []
         masks: list[torch.Tensor] = []
@@ -358,7 +441,7 @@ class GoalDDPGTrainer:
                 self.sync_policy()
                 te = time.perf_counter()
                 for hook in self.hooks:
-                    if hasattr(hook, "after_cycle"):
+                    if isinstance(hook, AfterCycleHook):
                         hook.after_cycle(self)
                 t_collect += tu - tc
                 t_update += te - tu
@@ -393,7 +476,7 @@ class GoalDDPGTrainer:
                 }
             )
             for hook in self.hooks:
-                if hasattr(hook, "metrics"):
+                if isinstance(hook, MetricsHook):
                     metrics.update(hook.metrics())
             self.counters.history.append(metrics)
             if self.run_logger is not None:
@@ -423,7 +506,7 @@ class GoalDDPGTrainer:
             "loss": self.loss.state_dict(),
             "actor_optim": self.actor_optim.state_dict(),
             "critic_optim": self.critic_optim.state_dict(),
-            "target_updater": self.target_updater.state_dict() if hasattr(self.target_updater, "state_dict") else {},
+            "target_updater": self.target_updater.state_dict(),
             "counters": asdict(self.counters),
             "last_losses": self._last_losses,
             "rng": {
@@ -431,7 +514,7 @@ class GoalDDPGTrainer:
                 "numpy": np.random.get_state(),
                 "python": random.getstate(),
             },
-            "hooks": [hook.state_dict() if hasattr(hook, "state_dict") else None for hook in self.hooks],
+            "hooks": [hook.state_dict() if isinstance(hook, StatefulHook) else None for hook in self.hooks],
             "eval_env_rng": self._eval_rng_state(),
         }
 
@@ -443,18 +526,33 @@ class GoalDDPGTrainer:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restores :meth:`state_dict` (as read back by
-        :func:`~torchrl_hcg.trainers.checkpoint.load_state`)."""
+        :func:`~torchrl_hcg.trainers.checkpoint.load_state`): every entry it saves.
+
+        Raises:
+            ValueError: the state holds another number of hooks than the trainer has, or a
+                state for a hook that cannot load one.
+        """
+        hook_states = state.get("hooks", [])
+        if len(hook_states) != len(self.hooks):
+            raise ValueError(f"The checkpoint holds the state of {len(hook_states)} trainer hooks, this trainer has "
+                             f"{len(self.hooks)} ({[type(h).__name__ for h in self.hooks]}).")
+        for hook, hs in zip(self.hooks, hook_states):
+            if hs is not None and not isinstance(hook, StatefulHook):
+                raise ValueError(f"The checkpoint holds a state for trainer hook {type(hook).__name__}, which has "
+                                 "no load_state_dict.")
         self.loss.load_state_dict(state["loss"])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.critic_optim.load_state_dict(state["critic_optim"])
+        if state.get("target_updater") is not None:  # checkpoints before it was restored hold {} or nothing
+            self.target_updater.load_state_dict(state["target_updater"])
         self.counters = Counters(**state["counters"])
         self._last_losses = state.get("last_losses", {})
         torch.set_rng_state(state["rng"]["torch"])
         np.random.set_state(tuple(state["rng"]["numpy"]))
         py = state["rng"]["python"]
         random.setstate((py[0], tuple(py[1]), py[2]))
-        for hook, hs in zip(self.hooks, state.get("hooks", [])):
-            if hs is not None and hasattr(hook, "load_state_dict"):
+        for hook, hs in zip(self.hooks, hook_states):
+            if hs is not None:
                 hook.load_state_dict(hs)
         if state.get("eval_env_rng") is not None:
             set_env_rng_state(self.eval_env, state["eval_env_rng"])

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
+from tensordict import TensorDictBase
 
 from torchrl_hcg.data.hcg_sampler import HCGSampler
 from torchrl_hcg.data.hcg_updater import P_VE_POINTS, HCGUpdater, ValidityLoss
 from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
+
+if TYPE_CHECKING:
+    from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer
 
 logger = logging.getLogger(__name__)
 
@@ -24,6 +28,11 @@ class HCGHook:
     buffer and calls :meth:`HCGUpdater.after_extend`; ``after_cycle(trainer)`` (the target
     networks moved once) calls :meth:`HCGUpdater.after_update`, so ``curriculum_every``
     counts cycles. Outside the trainer use :class:`~torchrl_hcg.data.HCGUpdater` directly.
+
+    It implements the trainer's hook protocols :class:`~torchrl_hcg.trainers.ddpg.AfterExtendHook`,
+    :class:`~torchrl_hcg.trainers.ddpg.AfterCycleHook`, :class:`~torchrl_hcg.trainers.ddpg.MetricsHook`
+    and :class:`~torchrl_hcg.trainers.ddpg.StatefulHook` (the updater's counters and the sampler's
+    curriculum are saved in and restored from checkpoints; the index is rebuilt from the buffer).
 
     Args:
         index, sampler, loss: the HCG parts (``sampler`` or ``loss`` may be ``None`` for
@@ -74,17 +83,17 @@ class HCGHook:
     def loss(self) -> ValidityLoss | None:
         return self.updater.loss
 
-    def after_extend(self, trainer: Any, episodes) -> None:
+    def after_extend(self, trainer: GoalDDPGTrainer, episodes: TensorDictBase) -> None:
         self.updater.bind(trainer.replay_buffer)
         self.updater.after_extend(episodes)
 
-    def rebuild(self, trainer: Any) -> None:
+    def rebuild(self, trainer: GoalDDPGTrainer) -> None:
         """Rebuilds the neighbour index and its clusters from the trainer's buffer now
         (after a reload, the index is derived data that is not checkpointed)."""
         self.updater.bind(trainer.replay_buffer)
         self.updater.rebuild()
 
-    def after_cycle(self, trainer: Any) -> None:
+    def after_cycle(self, trainer: GoalDDPGTrainer) -> None:
         self.updater.after_update()
 
     def update_curriculum(self) -> None:
