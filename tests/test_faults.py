@@ -518,6 +518,32 @@ def test_nan_rewards_stop_the_run_keeping_the_last_good_checkpoint(tmp_path, mon
     assert not [n for n, p in trainer.loss.named_parameters() if not torch.isfinite(p).all()]
 
 
+def test_nan_observations_never_reach_the_buffer_or_the_normaliser(tmp_path, monkeypatch):
+    trainer = build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 2000}, "model": {"hidden": [16]},
+                             "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 1, "batch_size": 16,
+                                         "test_episodes": 1}})
+    split = ddpg_mod.split_episodes
+    calls = {"n": 0}
+
+    def poisoned(batch, horizon):
+        eps = split(batch, horizon)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            eps.set("observation", torch.full_like(eps.get("observation"), float("nan")))
+        return eps
+
+    monkeypatch.setattr(ddpg_mod, "split_episodes", poisoned)
+    try:
+        trainer.collect()
+        stored = len(trainer.replay_buffer)
+        with pytest.raises(NonFiniteError, match=r"Non-finite collected observation"):
+            trainer.collect()
+        assert len(trainer.replay_buffer) == stored  # the NaN cycle was not stored
+        assert all(bool(torch.isfinite(b).all()) for b in trainer.normalizer.buffers())
+    finally:
+        trainer.collector.shutdown()
+
+
 def test_nan_parameters_stop_the_run_before_evaluation(tmp_path):
     run_dir = tmp_path / "nanp"
 

@@ -354,6 +354,8 @@ class GoalDDPGTrainer:
             self._iter = iter(self.collector)
         batch = next(self._iter)
         episodes = split_episodes(batch, self.horizon)
+        # before anything uses them: a NaN must not reach the buffer, the normaliser or the index
+        check_episodes(self, episodes)
         self.replay_buffer.extend(episodes)
         n = episodes.shape[0]
         per_ep = self.config.norm_samples_per_episode or self.horizon
@@ -433,8 +435,7 @@ class GoalDDPGTrainer:
             steps0, grads0 = self.counters.env_steps, self.counters.grad_steps
             while self.counters.cycle < cfg.cycles_per_epoch:
                 tc = time.perf_counter()
-                episodes = self.collect()
-                check_episodes(self, episodes)  # before the update trains on them
+                self.collect()  # checks the new episodes for NaN before storing them
                 tu = time.perf_counter()
                 losses = self.update()
                 check_cycle(self, losses, None)  # losses, targets, parameters: a NaN stops the run here
