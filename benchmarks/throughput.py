@@ -4,6 +4,8 @@ Ratios (ours / reference), each with a goal (issue 21):
 
 (a) collector     env steps/s of the trainer's TorchRL collector (exploring policy) over a
                   raw gymnasium loop that calls the same actor network per step.   goal >= 0.9
+                  A second row: a trainer with env.envs_per_worker=4 (one batched env, one
+                  policy call per step for 4 envs) over the same one-env raw loop.
 (b) update        gradient steps/s of ``trainer.update()`` at batch 256 (buffer sampling + HER
                   relabel + loss + backward + Adam) over a minimal plain-PyTorch fp32 DDPG
                   update, per update mode: fp32 (the recipe's exact default), fp32-fast
@@ -162,7 +164,7 @@ def trainer_config(env_id: str, *, updates: int, replay_size: int = 1_000_000, b
 class CollectorBench:
     """Ours: iterate the trainer's collector. Reference: raw gymnasium + the same actor."""
 
-    def __init__(self, env_id: str, steps: int) -> None:
+    def __init__(self, env_id: str, steps: int, batched: tuple[int, ...] = (4,)) -> None:
         import gymnasium
         import gymnasium_robotics
 
@@ -174,8 +176,18 @@ class CollectorBench:
         self.per_batch = self.trainer.config.episodes_per_cycle * self.T
         self.n_batches = max(1, round(steps / self.per_batch))
         self.iter = iter(self.trainer.collector)
+        # env.envs_per_worker=n: one worker stepping n envs, the policy called once per step for all
+        self.batched: dict[int, Any] = {}
+        for n in batched:
+            cfg = trainer_config(env_id, updates=0, replay_size=10_000, episodes=n)
+            cfg["env"]["envs_per_worker"] = n
+            tr = build_trainer(cfg)
+            it = iter(tr.collector)
+            next(it)  # warm-up
+            self.batched[n] = (tr, it, max(1, round(steps / (n * self.T))))
         self.net = self.trainer.policy.module  # GoalActorNet: forward(observation, desired_goal, achieved_goal)
         expl = self.trainer.collector.policy
+        expl = getattr(expl, "policy", expl)  # builder._DirectPolicy wraps the behaviour policy
         expl = [m for m in getattr(expl, "module", [expl]) if hasattr(m, "noise_eps")]
         self.noise_eps = expl[0].noise_eps if expl else 0.2
         self.random_eps = expl[0].random_eps if expl else 0.3
@@ -195,6 +207,19 @@ class CollectorBench:
             return n
 
         return timed(run)
+
+    def ours_batched(self, n: int) -> Callable[[], float]:
+        """The collector of a trainer with ``env.envs_per_worker=n`` (``episodes_per_cycle=n``)."""
+
+        def measure() -> float:
+            _, it, batches = self.batched[n]
+
+            def run() -> int:
+                return sum(next(it).numel() for _ in range(batches))
+
+            return timed(run)
+
+        return measure
 
     def raw(self, steps: int | None = None) -> float:
         steps = steps or self.n_batches * self.per_batch
@@ -583,7 +608,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if "a" in args.only:
         a = CollectorBench(args.env, sizes.a_steps)
-        groups["collector"] = Group(a.raw, {"ours": a.ours}, sizes.repeats)
+        groups["collector"] = Group(a.raw, {"ours": a.ours, **{f"ours_x{n}": a.ours_batched(n) for n in a.batched}},
+                                    sizes.repeats)
         extra["trainer.collect() env steps/s (collector + buffer extend + normaliser)"] = a.collect
     b256 = b5120 = None
     if "b" in args.only or "d" in args.only:
@@ -659,6 +685,9 @@ def main(argv: list[str] | None = None) -> int:
         v = results["collector"]
         row("collector", "(a) collector env steps/s", v["ours"], v["ref"], GOALS["collector"],
             "raw gymnasium + same actor", ratios=pairs["collector"]["ours"])
+        for cand in [k for k in v if k.startswith("ours_x")]:
+            row(f"collector_{cand[5:]}", f"(a) collector, env.envs_per_worker={cand[6:]}", v[cand], v["ref"],
+                GOALS["collector"], "raw gymnasium + same actor, one env", ratios=pairs["collector"][cand])
     if "update_256" in results and "b" in args.only:
         v = results["update_256"]
         for m in modes:

@@ -66,7 +66,7 @@ def test_is_success_with_reached_goal():
     # put the desired goal on the gripper: success and reward 0 right away
     env = make_goal_env("FetchReach-v4", seed=1)
     td = env.reset()
-    gym_env = env.base_env._env.unwrapped
+    gym_env = env._env.unwrapped  # GoalGymEnv: the (first) gymnasium env
     gym_env.goal = td["achieved_goal"].double().numpy().copy()
     td["action"] = torch.zeros(4)
     td = env.step(td)

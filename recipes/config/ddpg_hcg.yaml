@@ -13,6 +13,9 @@ overwrite: false      # true: a fresh run may replace the run already in logger.
 env:
   name: FetchReach-v4
   num_workers: 1      # env worker processes; > 1 uses MultiSyncCollector
+  envs_per_worker: 1  # envs stepped together in each worker, one policy call per step for all (a batched
+                      # GoalGymEnv); episodes_per_cycle % (num_workers * envs_per_worker) == 0; > 1 seeds
+                      # the envs differently (other episodes than 1); see benchmarks/README.md (a)
   kwargs: {}          # passed to make_goal_env (gym.make kwargs, or PointMassGoalEnv options)
 
 replay:

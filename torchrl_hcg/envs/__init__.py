@@ -3,6 +3,7 @@
 from torchrl_hcg.envs.goal_env import (
     GOAL_KEYS,
     GOAL_TASKS,
+    GoalGymEnv,
     env_rng_state,
     horizon,
     make_goal_env,
@@ -22,6 +23,7 @@ from torchrl_hcg.envs.rewards import (
 __all__ = [
     "GOAL_KEYS",
     "GOAL_TASKS",
+    "GoalGymEnv",
     "FetchReward",
     "GoalReward",
     "HandReachReward",

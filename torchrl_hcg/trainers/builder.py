@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict.nn import TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torchrl.envs import Compose, EnvBase
 
 from torchrl_hcg.data import (
@@ -212,6 +213,14 @@ def validate_config(cfg: Any) -> None:
         raise ValueError(
             f"Config field trainer.episodes_per_cycle={per_cycle} must be a multiple of env.num_workers={workers}."
         )
+    per_worker = _get(cfg, "env.envs_per_worker", 1)
+    if not isinstance(per_worker, int) or isinstance(per_worker, bool) or per_worker < 1:
+        raise ValueError(f"Config field env.envs_per_worker={per_worker!r} must be a positive integer (1: unbatched).")
+    if per_cycle % (workers * per_worker):
+        raise ValueError(
+            f"Config field env.envs_per_worker={per_worker}: trainer.episodes_per_cycle={per_cycle} must be a "
+            f"multiple of env.num_workers * env.envs_per_worker = {workers * per_worker}."
+        )
 
 
 EVAL_SEED_OFFSET = 10_000  # the evaluation env of a run with seed s is seeded s + 10_000
@@ -223,19 +232,110 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _env_factory(name: str, seed: int, device: str, kwargs: Mapping | None = None) -> Callable[[], EnvBase]:
+def _env_factory(
+    name: str, seed: int, device: str, kwargs: Mapping | None = None, num_envs: int | None = None
+) -> Callable[[], EnvBase]:
     kwargs = dict(kwargs or {})
 
     def make() -> EnvBase:
-        return make_goal_env(name, seed=seed, device=device, **kwargs)
+        if num_envs is None:
+            return make_goal_env(name, seed=seed, device=device, **kwargs)
+        return make_goal_env(name, seed=seed, device=device, num_envs=num_envs, **kwargs)
 
     return make
 
 
-def make_collector(env_fn: Callable[[], EnvBase], policy: Any, frames_per_batch: int, num_workers: int, seed: int):
-    """A TorchRL collector: in-process for one worker, ``MultiSyncCollector`` for several."""
+class _DirectPolicy(TensorDictModuleBase):
+    """The collector's view of a policy: the same modules, called without TensorDict dispatch.
+
+    For each plain :class:`~tensordict.nn.TensorDictModule` of ``policy`` (itself, or the
+    modules of a :class:`~tensordict.nn.TensorDictSequential`) it reads the ``in_keys``, calls
+    the wrapped ``nn.Module`` and writes the ``out_keys``; any other module (e.g. the
+    exploration) is called as usual. The computation, and so every random draw, is the same as
+    ``policy(td)``; what goes is tensordict's per-call overhead (argument dispatch, and a
+    ``TensorDict.from_any`` per output that looks pandas up with ``importlib`` each time), about
+    half a millisecond per step on a 2-core Xeon. The parameters are ``policy``'s own.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule, TensorDictSequential
+        >>> policy = TensorDictSequential(TensorDictModule(torch.nn.Linear(3, 2), ["obs"], ["action"]))
+        >>> td = TensorDict({"obs": torch.ones(3)}, [])
+        >>> bool((_DirectPolicy(policy)(td.clone())["action"] == policy(td.clone())["action"]).all())
+        True
+    """
+
+    def __init__(self, policy: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.policy = policy
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = list(policy.out_keys)
+        mods = list(policy.module) if isinstance(policy, TensorDictSequential) else [policy]
+        self._steps = [
+            (m.module, list(m.in_keys), list(m.out_keys)) if _is_plain_module(m) else (m, None, None) for m in mods
+        ]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for module, in_keys, out_keys in self._steps:
+            if in_keys is None:
+                tensordict = module(tensordict)
+                continue
+            out = module(*(tensordict.get(k) for k in in_keys))
+            if len(out_keys) == 1:
+                tensordict.set(out_keys[0], out)
+            else:
+                for key, value in zip(out_keys, out):
+                    tensordict.set(key, value)
+        return tensordict
+
+
+def _is_plain_module(module: Any) -> bool:
+    """A TensorDictModule whose call is exactly ``out_keys <- module.module(*in_keys)``."""
+    return (
+        type(module) is TensorDictModule
+        and module.method is None
+        and not module.method_kwargs
+        and module.inplace is True
+        and getattr(module, "_kwargs", None) is None  # in_keys given as a list, not as keyword names
+        and "_" not in module.out_keys
+        and not module._forward_hooks
+        and not module._forward_pre_hooks
+    )
+
+
+def make_collector(
+    env_fn: Callable[[], EnvBase],
+    policy: Any,
+    frames_per_batch: int,
+    num_workers: int,
+    seed: int,
+    *,
+    direct_policy: bool = True,
+):
+    """A TorchRL collector: in-process for one worker, ``MultiSyncCollector`` for several.
+
+    ``env_fn`` may build a batched env (``batch_size=[n]``, e.g. ``make_goal_env(...,
+    num_envs=n)``): the policy is then called once per step for its ``n`` envs, and with
+    ``frames_per_batch`` a multiple of ``n * T`` each batch holds whole episodes (all envs of a
+    goal task truncate together at ``T``). ``direct_policy`` calls the policy's plain
+    TensorDictModules without TensorDict dispatch (:class:`_DirectPolicy`, the same
+    computation and draws).
+
+    Examples:
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_hcg.envs import make_goal_env
+        >>> env_fn = lambda: make_goal_env("PointMassGoal-v0", seed=0)
+        >>> policy = TensorDictModule(lambda g: g.clamp(-1, 1), ["desired_goal"], ["action"])
+        >>> collector = make_collector(env_fn, policy, frames_per_batch=50, num_workers=1, seed=0)
+        >>> next(iter(collector)).shape
+        torch.Size([50])
+        >>> collector.shutdown()
+    """
     from torchrl.collectors import Collector, MultiSyncCollector
 
+    if direct_policy and isinstance(policy, TensorDictModuleBase):
+        policy = _DirectPolicy(policy)
     if num_workers == 1:
         collector = Collector(
             env_fn, policy, frames_per_batch=frames_per_batch, total_frames=-1, auto_register_policy_transforms=False
@@ -352,7 +452,10 @@ def build_trainer(
         checkpoint_every=int(_get(cfg, "trainer.checkpoint_every", 1)),
     )
     workers = int(_get(cfg, "env.num_workers", 1))
-    collector = make_collector(env_fn, behaviour, loop.episodes_per_cycle * T, workers, seed)
+    per_worker = int(_get(cfg, "env.envs_per_worker", 1))
+    # envs_per_worker > 1: one batched env per worker (one policy call per step for all)
+    collector_env_fn = env_fn if per_worker == 1 else _env_factory(name, seed, device, env_kwargs, per_worker)
+    collector = make_collector(collector_env_fn, behaviour, loop.episodes_per_cycle * T, workers, seed)
     eval_env = make_eval_env(name, seed, device, env_kwargs, int(_get(cfg, "trainer.eval_envs", 1)),
                              _get(cfg, "trainer.eval_seed", None))
     return GoalDDPGTrainer(
