@@ -242,3 +242,42 @@ def test_cher_code_selection_options():
     assert stats["cher/proximity_selected"] < stats["cher/proximity_candidates"]
     with pytest.raises(ValueError, match="subset_size"):
         CHERSampler(subset_size=0)
+
+
+def test_lambda_restarts_every_epoch_as_the_cher_code():
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_hcg.data import make_episode_buffer
+
+    sampler = CHERSampler(num_candidates=16, num_selected=8, lambda_growth=0.5, lambda_reset_every=3)
+    rb = make_episode_buffer(capacity=100, horizon=5, sampler=sampler, batch_size=8,
+                             generator=torch.Generator().manual_seed(0))
+    ag = torch.rand(4, 5, 2)
+    rb.extend(TensorDict({"achieved_goal": ag, "desired_goal": torch.rand(4, 5, 2), "next": {"achieved_goal": ag}},
+                         [4, 5]))
+    lams = []
+    for _ in range(7):
+        rb.sample()
+        lams.append(sampler.last_lambda)
+    # lambda = 1.5^step with step 0, 1, 2, then restarting at 0
+    assert lams == [1.0, 1.5, 2.25, 1.0, 1.5, 2.25, 1.0]
+    with pytest.raises(ValueError, match="lambda_reset_every must be None or an integer >= 1, got 0"):
+        CHERSampler(lambda_reset_every=0)
+
+
+def test_builder_restarts_lambda_every_epoch_on_request():
+    from torchrl_hcg.trainers import build_trainer, validate_config
+
+    cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "cher", "size": 2000}, "model": {"hidden": [16]},
+           "cher": {"lambda_reset": "epoch"},
+           "trainer": {"epochs": 1, "cycles_per_epoch": 3, "updates_per_cycle": 5, "batch_size": 16,
+                       "test_episodes": 1}}
+    trainer = build_trainer(cfg)
+    try:
+        assert trainer.replay_buffer.sampler.lambda_reset_every == 15
+    finally:
+        trainer.collector.shutdown()
+    cfg["cher"]["lambda_reset"] = "cycle"
+    with pytest.raises(ValueError, match=r"cher\.lambda_reset='cycle' is unknown; expected one of \['never', 'epo"):
+        validate_config(cfg)

@@ -90,6 +90,7 @@ cher:
   num_selected: 64
   num_neighbours: 5       # k of the goals' nearest-neighbour graph
   lambda_growth: 1.0e-4   # lambda = (1 + growth)^learning_step
+  lambda_reset: never     # never: learning_step counts all run (lambda reaches ~400 at 60k updates) | epoch: restarts every epoch (the CHER code)
   stochastic: true        # lazier-than-lazy greedy
   subset_size: null       # items per stochastic greedy step; null: ceil(N/k ln(1/0.1)) = 5 (CHER code: 3)
   symmetric: true         # symmetrised kNN graph (CHER code: false, directed)

@@ -218,6 +218,10 @@ class CHERSampler(HERSampler):
         num_candidates, num_selected: the candidate:selected ratio (CHER: 128, 64).
         num_neighbours: k of the kNN graph.
         lambda_growth: ``λ = (1 + lambda_growth)^learning_step`` (CHER: 1e-4).
+        lambda_reset_every: restart ``learning_step`` at 0 after this many :meth:`sample`
+            calls (``None``: never). The CHER code resets it at the start of every epoch
+            (``train.py``: ``config_cur.learning_step = 0``), so there λ only climbs from 1 to
+            about 1.23 within an epoch of 2,050 sample calls instead of growing all run.
         stochastic, epsilon: lazier-than-lazy greedy and its accuracy.
         subset_size: items evaluated per stochastic greedy step (``None``: set by
             ``epsilon``, 5 for 128 -> 64; the CHER code: 3).
@@ -254,6 +258,7 @@ class CHERSampler(HERSampler):
         num_selected: int = 64,
         num_neighbours: int = 5,
         lambda_growth: float = 1e-4,
+        lambda_reset_every: int | None = None,
         stochastic: bool = True,
         epsilon: float = 0.1,
         subset_size: int | None = None,
@@ -284,6 +289,9 @@ class CHERSampler(HERSampler):
         self.num_selected = int(num_selected)
         self.num_neighbours = int(num_neighbours)
         self.lambda_growth = float(lambda_growth)
+        if lambda_reset_every is not None and (not isinstance(lambda_reset_every, int) or lambda_reset_every < 1):
+            raise ValueError(f"lambda_reset_every must be None or an integer >= 1, got {lambda_reset_every!r}.")
+        self.lambda_reset_every = lambda_reset_every
         self.stochastic = bool(stochastic)
         self.epsilon = float(epsilon)
         self.subset_size = None if subset_size is None else int(subset_size)
@@ -348,6 +356,8 @@ class CHERSampler(HERSampler):
         # selection that keeps every candidate then returns HER's batch unchanged
         sel = sel.sort().values
         self.learning_step += 1
+        if self.lambda_reset_every is not None and self.learning_step >= self.lambda_reset_every:
+            self.learning_step = 0  # the CHER code's per-epoch restart of its curriculum
         self.last_num_candidates = n
         self.last_lambda = lam
         self._last_stats = {

@@ -138,6 +138,7 @@ def validate_config(cfg: Any) -> None:
     for field, allowed in (
         ("hcg.bound_mode", BOUND_MODES),
         ("hcg.familiarity", FAMILIARITY_RULES),
+        ("cher.lambda_reset", CHER_LAMBDA_RESETS),
         ("hcg.neighbour_dtype", NEIGHBOUR_DTYPES),
         ("hcg.p_ve_points", P_VE_POINTS),
         ("hcg.candidate_pool", ("future", "pool")),  # torchrl_hcg.data.hcg_sampler.CANDIDATE_POOLS
@@ -621,6 +622,10 @@ def _her_parts(cfg: Any, ctx: dict, sampler: HERSampler) -> dict:
     }
 
 
+#: ``cher.lambda_reset``: λ's learning step runs on all training (``never``) or restarts every
+#: epoch (``epoch``, as the CHER code does)
+CHER_LAMBDA_RESETS = ("never", "epoch")
+
 #: ``ebp.energy``: the trajectory energy of EBP, or one equal energy for every episode (the
 #: degenerate setting that must reproduce HER batch for batch, ``tests/test_equivalence.py``)
 EBP_ENERGIES = ("trajectory", "constant")
@@ -667,6 +672,10 @@ def _cher(cfg: Any, ctx: dict) -> dict:
         num_selected=int(_get(cfg, "cher.num_selected", 64)),
         num_neighbours=int(_get(cfg, "cher.num_neighbours", 5)),
         lambda_growth=float(_get(cfg, "cher.lambda_growth", 1e-4)),
+        lambda_reset_every=(
+            int(_get(cfg, "trainer.cycles_per_epoch", 50)) * int(_get(cfg, "trainer.updates_per_cycle", 40))
+            if _get(cfg, "cher.lambda_reset", "never") == "epoch" else None
+        ),
         stochastic=bool(_get(cfg, "cher.stochastic", True)),
         subset_size=_get(cfg, "cher.subset_size", None),
         symmetric=bool(_get(cfg, "cher.symmetric", True)),
