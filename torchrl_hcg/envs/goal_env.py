@@ -33,7 +33,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, StepCounter, TransformedEnv
 from torchrl.envs.libs.gym import default_info_dict_reader
 
-from torchrl_hcg.envs.point_mass import PointMassGoalEnv
+from torchrl_hcg.envs.point_mass import PointMassGoalEnv, done_spec
 
 __all__ = [
     "GOAL_TASKS",
@@ -286,13 +286,7 @@ class GoalGymEnv(EnvBase):
             device=dev,
         )
         self.reward_spec = Unbounded(shape=(*bs, 1), dtype=torch.float32, device=dev)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=dev),
-            shape=bs,
-            device=dev,
-        )
+        self.done_spec = done_spec(bs, dev)
 
     # ------------------------------------------------------------------ conversion
     def _shaped(self, x: torch.Tensor) -> torch.Tensor:

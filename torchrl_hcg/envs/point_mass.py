@@ -23,6 +23,20 @@ __all__ = ["PointMassGoalEnv"]
 logger = logging.getLogger(__name__)
 
 
+def done_spec(batch_size: Sequence[int], device: torch.device | str | None) -> Composite:
+    """The ``done``/``terminated``/``truncated`` flags ``[*batch_size, 1]`` of the goal envs.
+
+    Example:
+        >>> sorted(done_spec([2], "cpu").keys())
+        ['done', 'terminated', 'truncated']
+    """
+    bs = tuple(batch_size)
+    flags = ("done", "terminated", "truncated")
+    return Composite(
+        {k: Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=device) for k in flags}, shape=bs, device=device
+    )
+
+
 class PointMassGoalEnv(EnvBase):
     """Batched 2-D point mass that must reach a goal in the box ``[-1, 1]^2``.
 
@@ -114,13 +128,7 @@ class PointMassGoalEnv(EnvBase):
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(*bs, 2), dtype=torch.float32, device=dev)
         self.reward_spec = Bounded(-1.0, 0.0, shape=(*bs, 1), dtype=torch.float32, device=dev)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, shape=(*bs, 1), dtype=torch.bool, device=dev),
-            shape=bs,
-            device=dev,
-        )
+        self.done_spec = done_spec(bs, dev)
 
     @property
     def max_episode_steps(self) -> int:

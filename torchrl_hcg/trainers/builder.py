@@ -490,15 +490,10 @@ def make_eval_env(
     """The evaluation env: one env seeded ``seed + EVAL_SEED_OFFSET`` (its generator runs on
     across evaluations), or with ``eval_seed`` set, envs seeded from ``eval_seed`` alone, so
     every method and seed is evaluated on the same episodes. ``num_envs > 1`` batches them in
-    a :class:`~torchrl.envs.SerialEnv` (one policy call per step for all)."""
+    one env of ``batch_size [num_envs]`` (``make_goal_env(num_envs=...)``: one policy call per
+    step for all)."""
     base = seed + EVAL_SEED_OFFSET if eval_seed is None else int(eval_seed)
-    if num_envs == 1:
-        return _env_factory(name, base, device, kwargs)()
-    from torchrl.envs import SerialEnv
-
-    env = SerialEnv(num_envs, [_env_factory(name, base + i, device, kwargs) for i in range(num_envs)])
-    env.set_seed(base)
-    return env
+    return _env_factory(name, base, device, kwargs, None if num_envs == 1 else num_envs)()
 
 
 def _ddpg_loss(cfg: Any, ctx: dict, cls: type = GoalDDPGLoss, index: Any = None, **kwargs) -> GoalDDPGLoss:

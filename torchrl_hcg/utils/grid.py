@@ -223,10 +223,11 @@ def portable_paths(text: str, root: str | os.PathLike | None = None) -> str:
     else reduced to its last two parts. Committed run folders carry no path of the machine.
 
     Examples:
-        >>> portable_paths("run_dir: /home/u/proj/runs/g/T/her/seed0", root="/home/u/proj")
+        >>> import tempfile
+        >>> root, other = (Path(tempfile.mkdtemp()).resolve() for _ in range(2))  # this repo, another checkout
+        >>> portable_paths(f"run_dir: {root}/runs/g/T/her/seed0", root=root)
         'run_dir: runs/g/T/her/seed0'
-        >>> cmd = '["/home/u/proj/.venv/bin/python", "/tmp/src/recipes/ddpg_hcg.py", "seed=0"]'
-        >>> portable_paths(cmd, "/home/u/proj")
+        >>> portable_paths(f'["{root}/.venv/bin/python", "{other}/recipes/ddpg_hcg.py", "seed=0"]', root)
         '[".venv/bin/python", "recipes/ddpg_hcg.py", "seed=0"]'
     """
     base = Path(root if root is not None else os.getcwd()).resolve()
