@@ -56,7 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 GOALS = {"collector": 0.9, "train_loop": 2.0}
 MODE_GOALS = {"fp32": 1.0, "fp32-fast": 1.0, "fp32-compile": 1.0, "bf16": 1.8, "bf16-compile": 1.8}
 
-#: update modes: the trainer's ``optim`` config fields (see recipes/config/ddpg_hcg.yaml)
+#: update modes: the trainer's ``optim`` config fields (see torchrl_hcg/trainers/config.py)
 MODES: dict[str, dict] = {
     "fp32": {},  # the recipe's default: exact fp32, single-tensor Adam, one sample call per batch
     "fp32-fast": {"fused": True, "sample_block": True},

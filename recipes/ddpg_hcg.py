@@ -14,7 +14,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from torchrl_hcg.trainers.run import train_from_config
+from torchrl_hcg.trainers.run import train_from_config  # importing the trainers registers the config schema
 
 
 @hydra.main(config_path="config", config_name="ddpg_hcg", version_base=None)

@@ -20,14 +20,24 @@ def _cfg(**over):
     "over, pattern",
     [
         ({"replay__kind": "prioritised"}, r"replay\.kind='prioritised' is unknown; expected one of"),
-        ({"replay__size": 0}, r"replay\.size must be a positive"),
-        ({"replay__size": -5}, r"replay\.size must be a positive"),
-        ({"trainer__epochs": 0}, r"trainer\.epochs must be a positive"),
+        ({"replay__size": 0}, r"replay\.size=0 is not allowed; expected a number >= 1"),
+        ({"replay__size": -5}, r"replay\.size=-5 is not allowed; expected a number >= 1"),
+        ({"trainer__epochs": 0}, r"trainer\.epochs=0 is not allowed; expected a number >= 1"),
+        ({"trainer__epochs": "ten"}, r"Config field trainer\.epochs: Value 'ten' of type 'str' could not be converted"),
+        ({"trainer__epochs": 2.5}, r"Config field trainer\.epochs: Value '2\.5' of type 'float'"),
+        ({"hcg__eps_2": 0.5}, r"Config field hcg\.eps_2 is unknown \(not in the schema"),
+        ({"model__hidden": [64, 0]}, r"model\.hidden=\[64, 0\] is not allowed; "
+                                         r"expected a list of items each a number >= 1"),
+        ({"logger__backends": ["csv", "tensorboard"]}, r"logger\.backends=\['csv', 'tensorboard'\] is not allowed; "
+                                                      r"expected a list of items each one of \['csv', 'wandb'\]"),
+        ({"optim__fused": "yes"}, r"optim\.fused='yes' is unknown; expected one of \['auto', True, False\]"),
+        ({"hcg__max_index_points": "most"}, r"hcg\.max_index_points='most' is not allowed; "
+                                                 r"expected a number >= 1 or 'all'"),
         ({"trainer__batch_size": 5000}, r"trainer\.batch_size=5000 is larger than replay\.size=1000"),
-        ({"trainer__updates_per_cycle": -1}, r"trainer\.updates_per_cycle must be >= 0"),
-        ({"optim__gamma": 1.5}, r"optim\.gamma must be in \(0, 1\)"),
+        ({"trainer__updates_per_cycle": -1}, r"trainer\.updates_per_cycle=-1 is not allowed; expected a number >= 0"),
+        ({"optim__gamma": 1.5}, r"optim\.gamma=1\.5 is not allowed; expected a number > 0 and < 1"),
         ({"replay__size": 10}, r"replay\.size=10 must hold at least one episode"),
-        ({"model__goal_input": "relatve"}, r"model\.goal_input='relatve' is unknown"),
+        ({"model__goal_input": "relatve"}, r"model\.goal_input='relatve' is unknown; expected one of"),
         ({"hcg__bound_mode": "min"}, r"hcg\.bound_mode='min' is unknown; expected one of \['replace', 'max'\]"),
         ({"hcg__neighbour_dtype": "fp16"}, r"hcg\.neighbour_dtype='fp16' is unknown"),
         ({"env__num_workers": 2, "trainer__episodes_per_cycle": 3},
@@ -138,5 +148,27 @@ def test_balanced_state_weight_is_sqrt_of_goal_over_state_dims():
         assert trainer.hooks[0].index.index.state_weight == pytest.approx((2 / 4) ** 0.5)
     finally:
         trainer.collector.shutdown()
-    with pytest.raises(ValueError, match=r"hcg\.state_weight must be a number >= 0 or 'balanced', got 'equal'"):
+    with pytest.raises(ValueError, match=r"hcg\.state_weight='equal' is not allowed; "
+                                         r"expected a number >= 0 or 'balanced'"):
         validate_config(_cfg(hcg__state_weight="equal"))
+
+
+@pytest.mark.parametrize("hcg, expected", [({}, 0.2), ({"lipschitz": 2.0, "radius": 0.5}, 1.0), ({"eps2": 0.7}, 0.7)])
+def test_eps2_is_tied_to_eq5_unless_given(hcg, expected):
+    """hcg.eps2=null (the default): eps2 = 1/(L*eps1), so F <= eps2 flags a state exactly when a
+    neighbour's value differs by at least L*eps1 (Eq. 5 allows less inside the radius)."""
+    from torchrl_hcg.trainers import build_trainer
+
+    cfg = _cfg(replay__kind="hcg", model__hidden=[8], trainer__updates_per_cycle=1, trainer__cycles_per_epoch=1)
+    cfg["hcg"] = {**cfg.get("hcg", {}), **hcg}
+    trainer = build_trainer(cfg)
+    try:
+        assert trainer.loss.value_estimator.eps2 == pytest.approx(expected)
+    finally:
+        trainer.collector.shutdown()
+
+
+def test_tied_eps2_needs_a_lipschitz_span():
+    with pytest.raises(ValueError, match=r"hcg\.eps2=null ties eps2 to 1/\(L\*eps1\), undefined for hcg\.lipschitz=0"):
+        validate_config(_cfg(replay__kind="hcg", hcg__lipschitz=0.0))
+    validate_config(_cfg(replay__kind="hcg", hcg__lipschitz=0.0, hcg__eps2=1.0))  # a number: as given

@@ -130,8 +130,9 @@ def test_trainer_with_envs_per_worker_collects_aligned_episodes():
 @pytest.mark.parametrize(
     ("env", "match"),
     [
-        ({"envs_per_worker": 0}, r"env\.envs_per_worker=0 must be a positive integer"),
-        ({"envs_per_worker": 1.5}, r"env\.envs_per_worker=1\.5 must be a positive integer"),
+        ({"envs_per_worker": 0}, r"env\.envs_per_worker=0 is not allowed; expected a number >= 1"),
+        ({"envs_per_worker": 1.5}, r"Config field env\.envs_per_worker: Value '1\.5' of type 'float' "
+                                   r"could not be converted to Integer"),
         ({"envs_per_worker": 3}, r"env\.envs_per_worker=3: trainer\.episodes_per_cycle=4 must be a multiple"),
         ({"envs_per_worker": 4, "num_workers": 2}, r"num_workers \* env\.envs_per_worker = 8"),
     ],

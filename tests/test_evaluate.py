@@ -95,8 +95,8 @@ def test_episodes_must_fill_the_batched_envs():
     [
         ({"test_episodes": 10, "eval_envs": 4},
          r"trainer\.test_episodes=10 must be a multiple of trainer\.eval_envs=4"),
-        ({"eval_envs": 0}, r"trainer\.eval_envs must be a positive"),
-        ({"eval_seed": -1}, r"trainer\.eval_seed must be null or an integer >= 0, got -1"),
+        ({"eval_envs": 0}, r"trainer\.eval_envs=0 is not allowed; expected a number >= 1"),
+        ({"eval_seed": -1}, r"trainer\.eval_seed=-1 is not allowed; expected a number >= 0"),
     ],
 )
 def test_bad_evaluation_config_names_the_field(trainer, pattern):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from torchrl_hcg.trainers import build_trainer
@@ -136,23 +138,37 @@ def test_a_folder_with_metrics_but_no_checkpoint_is_protected_too(tmp_path):
     [
         ("replay.strategy=futur", r"replay.strategy='futur' is unknown; expected one of \['future', 'final'"),
         ("replay.storage=disk", r"replay.storage='disk' is unknown; expected one of \['tensor', 'memmap'\]"),
-        ("logger.backends=[tensorboard]", r"logger.backends=\['tensorboard'\].*any of \['csv', 'wandb'\]"),
-        ("model.hidden=abc", r"model.hidden='abc' must be a list of positive integers"),
-        ("hcg.alpha=0.5", r"hcg.alpha=0.5 must be a number in \[-1, 0\]"),
+        ("logger.backends=[tensorboard]", r"logger.backends=\['tensorboard'\].*each one of \['csv', 'wandb'\]"),
+        ("model.hidden=abc", r"Config field model.hidden: .*is not a ListConfig, list or tuple"),
+        ("trainer.batch_size=big", r"Config field trainer.batch_size: Value 'big' of type 'str' could not be"),
+        ("hcg.eps_2=0.5", r"Key 'eps_2' not in 'HCGConfig'"),
+        ("hcg.alpha=0.5", r"hcg.alpha=0.5 is not allowed; expected a number >= -1 and <= 0"),
         ("logger.wandb_mode=offlne", r"logger.wandb_mode='offlne' is unknown"),
-        ("overwrite=yes", r"overwrite='yes' must be true or false"),
+        ("overwrite=maybe", r"Config field overwrite: Value 'maybe' is not a valid bool"),
     ],
 )
 def test_a_bad_config_is_refused_before_any_file_is_touched(run, tmp_path, override, pattern):
+    """A wrong type or unknown key fails when hydra composes the config from the schema
+    (ConfigCompositionException, as on the command line), a value outside a field's choices or
+    range when the run starts (ValueError); either way nothing is written."""
+
+    def refused(run_dir, *args):
+        with pytest.raises((ValueError, ConfigCompositionException)) as info:
+            _train(run_dir, *args)
+        text = f"{info.value}\n{info.value.__cause__}"
+        if isinstance(info.value, ConfigCompositionException):  # hydra's wording: field, then the reason
+            key = override.split("=")[0]
+            assert key in text, text
+            text = f"Config field {key}: " + str(info.value.__cause__).split("\n")[0] + "; " + text
+        assert re.search(pattern, text), text
+
     before = _snapshot(run)
     for extra in ((), ("overwrite=true",), ("resume=auto",)):
         if override.startswith("overwrite") and extra:
             continue
-        with pytest.raises(ValueError, match=pattern):
-            _train(run, "trainer.epochs=3", *extra, override)
+        refused(run, "trainer.epochs=3", *extra, override)
     assert _snapshot(run) == before
-    with pytest.raises(ValueError, match=pattern):
-        _train(tmp_path / "new", override)
+    refused(tmp_path / "new", override)
     assert not (tmp_path / "new").exists()
 
 
@@ -296,7 +312,7 @@ def test_a_legacy_pickle_checkpoint_is_not_opened(tmp_path):
     run_dir = tmp_path / "old"
     (run_dir / "checkpoint").mkdir(parents=True)
     torch.save(_evil(tmp_path), run_dir / "checkpoint" / "trainer.pt")
-    OmegaConf.save(OmegaConf.create({"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 250},
+    OmegaConf.save(OmegaConf.create({"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "her", "size": 250},
                                      "model": {"hidden": [16]}, "trainer": {"batch_size": 16}}),
                    run_dir / "config.yaml")
     with pytest.raises(LegacyCheckpointError, match="pickle-based format"):
@@ -519,7 +535,8 @@ def test_nan_rewards_stop_the_run_keeping_the_last_good_checkpoint(tmp_path, mon
 
 
 def test_nan_observations_never_reach_the_buffer_or_the_normaliser(tmp_path, monkeypatch):
-    trainer = build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 2000}, "model": {"hidden": [16]},
+    trainer = build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "her", "size": 2000},
+                             "model": {"hidden": [16]},
                              "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 1, "batch_size": 16,
                                          "test_episodes": 1}})
     split = ddpg_mod.split_episodes
@@ -624,6 +641,23 @@ def test_a_resume_accepts_safe_overrides_and_repeated_values(run):
     saved = OmegaConf.load(run / "config.yaml")
     assert saved.trainer.epochs == 3 and saved.trainer.test_episodes == 2 and saved.resume == str(run)
     assert [r["epoch"] for r in _rows(run)] == [1, 2, 3]
+
+
+def test_a_run_started_with_a_preset_resumes_with_its_own_command(tmp_path):
+    """`scale=` is a config group, not a field: the run's own command (preset included)
+    resumes it; a command whose preset would change the run is refused, naming the field."""
+    run_dir = tmp_path / "preset"
+    own = ("scale=w2", "env.num_workers=1", "trainer.batch_size=16", "replay.size=1000")
+    _train(run_dir, "trainer.epochs=1", *own, cli=("trainer.epochs=1", *own))
+    before = _snapshot(run_dir)
+    other = ("scale=paper", "env.num_workers=1", "trainer.batch_size=16", "replay.size=1000", "threads=1",
+             "trainer.test_episodes=1", "trainer.eval_envs=1", "resume=auto")
+    with pytest.raises(ValueError, match=r"trainer\.eval_seed: 1000000 \(from scale=paper\) \(the run has None\)"):
+        _train(run_dir, "trainer.epochs=2", *other, cli=("trainer.epochs=2", *other))
+    assert _snapshot(run_dir) == before
+    again = (*own, "resume=auto")
+    _train(run_dir, "trainer.epochs=2", *again, cli=("trainer.epochs=2", *again))
+    assert [r["epoch"] for r in _rows(run_dir)] == [1, 2]
 
 
 def test_a_trusted_legacy_checkpoint_can_be_converted_explicitly(run):

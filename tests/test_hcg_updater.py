@@ -115,9 +115,25 @@ def test_hook_accepts_no_loss_and_drives_the_updater():
     hook.min_valid = 7
     assert hook.updater.min_valid == 7
     state = hook.state_dict()
-    assert state == {"episodes_since": 0, "cycles": 1, "stats": hook.metrics()}
-    hook.load_state_dict(state)
-    assert hook.updater.episodes_since == hook.rebuild_every  # rebuild at the next extend
+    assert {k: state[k] for k in ("episodes_since", "cycles", "stats")} == {
+        "episodes_since": 0, "cycles": 1, "stats": hook.metrics()}
+    built = hook.index.index.states.clone()
+    # a fresh hook restored from the state rebuilds the same index from the buffer's rows
+    # (the normaliser moved on since the build: the rows' features are those of then)
+    index.normalizer.update_from(_episodes(4).reshape(-1))
+    then = state["index"]["last_build"]["normalizer"]
+    assert any(not torch.equal(v, then[k]) for k, v in index.normalizer.state_dict().items())
+    rb2, sampler2, index2 = _parts()
+    rb2.extend(eps)
+    index2.normalizer.load_state_dict(index.normalizer.state_dict())
+    other = HCGHook(index2, sampler2, None, rebuild_every=2, curriculum_every=1, min_valid=1)
+    other.load_state_dict(state)
+    assert other.updater.episodes_since == 0 and other.index.is_empty  # rebuilt once the buffer is known
+    other.after_extend(SimpleNamespace(replay_buffer=rb2), eps[:0])
+    assert torch.equal(other.index.index.states, built)
+    # a state without the index (an older checkpoint) rebuilds from the whole buffer at the next extend
+    hook.load_state_dict({k: state[k] for k in ("episodes_since", "cycles", "stats")})
+    assert hook.updater.episodes_since == hook.rebuild_every
 
 
 def test_hook_and_updater_draw_the_same():

@@ -172,8 +172,8 @@ def test_sample_block_draws_one_block_per_cycle():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("precision", "fp16"), ("fused", "yes"), ("compile", "true"), ("sample_block", 1)],
+    [("precision", "fp16"), ("fused", "yes"), ("compile", "maybe"), ("sample_block", "often")],
 )
 def test_bad_optim_fields_name_field_value_and_allowed(field, value):
-    with pytest.raises(ValueError, match=rf"optim\.{field}={value!r}.*expected one of"):
+    with pytest.raises(ValueError, match=rf"optim\.{field}.*{value}.*expected (one of|bool)"):
         build_trainer(_cfg(**{field: value}))

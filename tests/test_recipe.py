@@ -66,7 +66,9 @@ def test_recipe_smoke_and_resume(tmp_path):
 @pytest.mark.parametrize(
     "arg, pattern",
     [("replay.kind=nope", "replay.kind='nope' is unknown"),
-     ("trainer.batch_size=0", "trainer.batch_size must be a positive")],
+     ("trainer.batch_size=0", "trainer.batch_size=0 is not allowed; expected a number >= 1"),
+     ("trainer.batch_size=big", "Value 'big' of type 'str' could not be converted to Integer"),  # hydra: the schema
+     ("hcg.eps_2=0.5", "Key 'eps_2' not in 'HCGConfig'")],
 )
 @pytest.mark.slow  # a hydra subprocess per case; test_builder checks the same fields in-process
 def test_recipe_rejects_bad_config(tmp_path, arg, pattern):
@@ -96,3 +98,24 @@ def test_multirun_with_resume_auto_is_a_resumable_grid(tmp_path):
     assert (out.stdout + out.stderr).count("resume=auto: continuing") == 2
     assert [[r["env_steps"] for r in _rows(d)] for d in dirs] == [[100, 200], [100, 200]]
     assert "seed: 1" in (dirs[1] / "config.yaml").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["her", "hcg"])
+def test_recipe_reproduces_a_committed_run(tmp_path, kind):
+    """The recipe's curves do not drift as the code changes: the first 3 epochs of the
+    committed FetchReach ablation run (seed 0, made by an earlier commit) come out again,
+    every logged number but timings equal (the command is the one in its DONE.json)."""
+    committed = ROOT / "docs" / "runs" / "ablation_reach" / "FetchReach-v4" / kind / "seed0"
+    done = json.loads((committed / "DONE.json").read_text())
+    args = [a for a in done["command"][2:] if not a.startswith(("logger.run_dir=", "trainer.epochs="))]
+    args += ["hcg.eps2=1.0"] if kind == "hcg" else []  # the default when it was made (now tied to Eq. 5)
+    run_dir = tmp_path / "run"
+    out = _run([*args, "trainer.epochs=3", f"logger.run_dir={run_dir}"], cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    old = [json.loads(x) for x in (committed / "metrics.jsonl").read_text().splitlines()][:3]
+    new = _rows(run_dir)
+    assert len(new) == 3
+    for a, b in zip(old, new):
+        keys = [k for k in a if not k.startswith("time/") and k not in ("wall_time", "hcg/index_build_s")]
+        assert {k: b.get(k) for k in keys} == {k: a[k] for k in keys}, a["epoch"]

@@ -127,6 +127,6 @@ def test_builder_wires_and_checks_max_index_points():
         assert trainer.replay_buffer.sampler.index.max_points == 100_000
     finally:
         trainer.collector.shutdown()
-    with pytest.raises(ValueError, match=r"hcg\.max_index_points='most' is not allowed; expected a positive "
-                                         r"integer, null or 'all'"):
+    with pytest.raises(ValueError, match=r"hcg\.max_index_points='most' is not allowed; expected a number >= 1 "
+                                         r"or 'all'"):
         validate_config({**base, "hcg": {"max_index_points": "most"}})

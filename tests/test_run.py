@@ -84,7 +84,7 @@ def test_load_run_errors(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="no config.yaml"):
         load_run(tmp_path)
-    OmegaConf.save(OmegaConf.create({"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 100},
+    OmegaConf.save(OmegaConf.create({"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "her", "size": 100},
                                       "trainer": {"batch_size": 16}}),
                    tmp_path / "config.yaml")
     with pytest.raises(FileNotFoundError, match="No checkpoint"):

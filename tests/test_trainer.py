@@ -13,7 +13,7 @@ def _cfg(**trainer):
     return {
         "seed": 0,
         "env": {"name": "PointMassGoal-v0", "kwargs": EASY},
-        "replay": {"size": 20_000},
+        "replay": {"kind": "her", "size": 20_000},
         "model": {"hidden": [64, 64]},
         # the point mass pays one reward unit per step; the baselines action penalty
         # (1.0 · mean a²) costs as much as a step and makes slow, failing policies optimal
@@ -107,13 +107,66 @@ def test_resume_evaluates_the_same_episodes_and_does_not_replay_training_goals(t
     resumed.train()
     # the evaluation env continues its stream: the same eval episodes as the uninterrupted run
     assert torch.equal(env_rng_state(resumed.eval_env)["torch"], env_rng_state(straight.eval_env)["torch"])
-    # the training envs were reseeded from (seed, episodes): the episodes after the resume
-    # are not a replay of the run's first episodes (which is what reseeding with `seed` gave)
+    # the training envs continue their streams (put back to their state at the checkpoint):
+    # the episodes after the resume are not a replay of the run's first episodes (which is
+    # what reseeding with `seed` gave)
     n = first.counters.episodes
     assert torch.equal(_first_goals(resumed, slice(0, n)), _first_goals(straight, slice(0, n)))
     assert not torch.isclose(_first_goals(resumed, slice(n, 2 * n)), _first_goals(resumed, slice(0, n))).all(-1).any()
     for t in (straight, first, resumed):
         t.collector.shutdown()
+
+
+@pytest.mark.parametrize("kind, workers", [("her", 1), ("cher", 1), ("ebp", 1), ("hcg", 1),
+                                           pytest.param("her", 2, marks=pytest.mark.slow),
+                                           pytest.param("hcg", 2, marks=pytest.mark.slow)])
+def test_a_resumed_run_equals_the_uninterrupted_run(tmp_path, kind, workers):
+    """A run stopped after epoch 1 and resumed from its checkpoint gives the uninterrupted
+    run's epoch 2 exactly: the training envs are put back to the state their last reset
+    started from (and, in worker processes, the exploration noise's generator), so the
+    same episodes are collected with the same noise, stored and trained on; HCG's index is
+    rebuilt from the rows its last build read, with the normaliser of then."""
+    small = {"epochs": 1, "cycles_per_epoch": 3, "updates_per_cycle": 3, "test_episodes": 2, "batch_size": 32}
+
+    def cfg(**t):
+        c = _cfg(**{**small, **t})
+        c["replay"]["kind"] = kind
+        c["env"]["num_workers"] = workers
+        c["trainer"]["episodes_per_cycle"] = 2
+        c["ebp"] = {"energy": "constant"}  # the point mass has no object energy
+        c["cher"] = {"num_candidates": 32, "num_selected": 16}
+        c["hcg"] = {"num_clusters": 4, "rebuild_every": 4, "curriculum_every": 2}  # a rebuild between checkpoints
+        return c
+
+    # each trainer is built right before it trains: building seeds the process's generators
+    trainers = [build_trainer(cfg(epochs=2))]
+    try:
+        straight = trainers[0]
+        straight.train()
+        trainers.append(build_trainer(cfg(), run_dir=tmp_path))
+        trainers[1].train()
+        trainers[1].collector.shutdown()
+        trainers.append(build_trainer(cfg(epochs=2), run_dir=tmp_path))
+        resumed = trainers[2]
+        resumed.load_checkpoint(tmp_path)
+        resumed.train()
+
+        def logged(t):
+            return {k: v for k, v in t.counters.history[-1].items() if not k.startswith("time/") and k != "wall_time"
+                    and k != "hcg/index_build_s"}
+
+        assert logged(resumed) == logged(straight)
+        a, b = straight.replay_buffer.storage, resumed.replay_buffer.storage
+        n = len(straight.replay_buffer)
+        assert n == len(resumed.replay_buffer) == 2 * 3 * 2 * EASY["max_episode_steps"]  # 2 epochs x 3 cycles x 2 eps
+        for key in ("observation", "desired_goal", "action"):
+            assert torch.equal(a[:n][key], b[:n][key]), key
+        for p, q in zip(straight.loss.actor_network_params.values(True, True),
+                        resumed.loss.actor_network_params.values(True, True)):
+            assert torch.equal(p, q)
+    finally:
+        for t in trainers:
+            t.collector.shutdown()
 
 
 def test_worker_policies_receive_new_weights_every_cycle():

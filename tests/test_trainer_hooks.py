@@ -127,13 +127,10 @@ def test_everything_saved_is_restored():
         fresh.load_state_dict(state)
         restored = fresh.state_dict()
         assert state.keys() == restored.keys()
-        # the one deliberate exception: HCGUpdater schedules an index rebuild at the next extend
-        # (the index is derived data, not checkpointed), so its episode count restarts at rebuild_every
-        (saved_hook,), (restored_hook,) = state["hooks"], restored["hooks"]
-        assert restored_hook.pop("episodes_since") == fresh.hooks[0].rebuild_every
-        saved_hook = {k: v for k, v in saved_hook.items() if k != "episodes_since"}
-        assert _equal(saved_hook, restored_hook)
-        for key in state.keys() - {"hooks"}:
+        # HCG's index is restored from the rows of its last build (rebuilt once the buffer is
+        # bound); until then the loaded index state is what a save writes
+        assert state["hooks"][0]["index"]["last_build"] is not None
+        for key in state:
             assert _equal(state[key], restored[key]), key
         assert fresh.target_updater.initialized
     finally:

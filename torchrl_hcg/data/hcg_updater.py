@@ -141,6 +141,7 @@ class HCGUpdater:
         self.episodes_since = 0
         self.num_target_updates = 0
         self._stats: dict[str, float] = {}
+        self._pending_index: dict[str, Any] | None = None  # a loaded index state, rebuilt once the buffer is bound
 
     def bind(self, replay_buffer: ReplayBuffer) -> None:
         """Sets the buffer the index is built from (for an updater created without one)."""
@@ -151,6 +152,7 @@ class HCGUpdater:
         """Counts newly stored episodes (a number, or the ``[n, T]`` batch just written) and
         rebuilds the index when ``rebuild_every`` have accumulated or the index is empty."""
         n = int(episodes) if isinstance(episodes, int) else int(episodes.shape[0])
+        self._restore_index()
         self.episodes_since += n
         if self.index.is_empty or self.episodes_since >= self.rebuild_every:
             self.rebuild()
@@ -169,6 +171,7 @@ class HCGUpdater:
         reload: the index is derived data that is not checkpointed)."""
         if self.replay_buffer is None:
             raise RuntimeError("HCGUpdater has no replay buffer: pass one or call bind(replay_buffer) first.")
+        self._pending_index = None  # a fresh build replaces a loaded one
         self.index.rebuild(self.replay_buffer)
         self._invalidate()
         self.episodes_since = 0
@@ -182,6 +185,7 @@ class HCGUpdater:
     @torch.no_grad()
     def update_curriculum(self) -> None:
         """One curriculum update (Eq. 8) from ``validity_points`` indexed experiences."""
+        self._restore_index()
         if self.sampler is None or self.index.is_empty or self.index.index.payload is None:
             return
         m = self.index.num_points
@@ -207,13 +211,41 @@ class HCGUpdater:
         return dict(self._stats)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"episodes_since": self.episodes_since, "cycles": self.num_target_updates, "stats": self._stats}
+        """The schedules' counters, the draw generator and what rebuilds the index exactly
+        (:meth:`ReplayNeighbourIndex.state_dict`: the rows its last build read, not the
+        FAISS index itself)."""
+        return {
+            "episodes_since": self.episodes_since,
+            "cycles": self.num_target_updates,
+            "stats": self._stats,
+            "generator": self.generator.get_state() if self.generator is not None else None,
+            # a loaded index not rebuilt yet is saved as it was loaded
+            "index": self._pending_index if self._pending_index is not None
+            else self.index.state_dict() if hasattr(self.index, "state_dict") else None,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores :meth:`state_dict`. The index is rebuilt from the (restored) buffer's rows
+        its last build read, at the next :meth:`after_extend` or :meth:`update_curriculum`
+        (or at once if the buffer is bound), so a resumed run queries the index the
+        uninterrupted run did. A state without it (older checkpoints) rebuilds the index
+        from the whole buffer at the next extend instead."""
         self.num_target_updates = state["cycles"]
         self._stats = dict(state["stats"])
-        # the index is derived data: rebuild it from the restored buffer at the next extend
-        self.episodes_since = self.rebuild_every
+        if self.generator is not None and state.get("generator") is not None:
+            self.generator.set_state(state["generator"])
+        if state.get("index") is not None and state["index"].get("last_build"):
+            self.episodes_since = int(state["episodes_since"])
+            self._pending_index = state["index"]
+        else:  # the index is derived data: rebuild it from the restored buffer at the next extend
+            self.episodes_since = self.rebuild_every
+
+    def _restore_index(self) -> None:
+        if self._pending_index is None or self.replay_buffer is None:
+            return
+        state, self._pending_index = self._pending_index, None
+        self.index.load_state_dict(state, self.replay_buffer)
+        self._invalidate()
 
     def __repr__(self) -> str:
         return (

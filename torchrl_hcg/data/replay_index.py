@@ -1,9 +1,10 @@
 """The HCG neighbour index over an episode replay buffer (Section 3.2, Algorithm 1)."""
 from __future__ import annotations
 
+import copy
 import logging
 import time
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -140,6 +141,7 @@ class ReplayNeighbourIndex:
         self.version = 0
         self.last_build_s = 0.0
         self.is_hindsight = torch.zeros(0, dtype=torch.bool)
+        self._last_build: dict[str, Any] | None = None  # what the last build read: rows, goal rows, normaliser
 
     # ------------------------------------------------------------------ features
     @property
@@ -159,16 +161,20 @@ class ReplayNeighbourIndex:
         desired_goal: torch.Tensor,
         achieved_goal: torch.Tensor | None,
         relative_goal: torch.Tensor | None = None,
+        *,
+        normalizer: GoalFeatureNormalizer | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised ``(s, g̃)`` (or ``(s, g)``) search features; a given ``relative_goal``
-        is used instead of ``desired_goal - achieved_goal``."""
-        s = self.normalizer.obs(observation)
+        is used instead of ``desired_goal - achieved_goal`` (``normalizer``: another one than
+        the index's, e.g. its statistics at an earlier build)."""
+        norm = self.normalizer if normalizer is None else normalizer
+        s = norm.obs(observation)
         if self.goal_space == "relative":
             if relative_goal is None:
                 relative_goal = self.goal_feature(desired_goal, achieved_goal)
-            g = self.normalizer.rel_goal(relative_goal)
+            g = norm.rel_goal(relative_goal)
         else:
-            g = self.normalizer.goal(desired_goal)
+            g = norm.goal(desired_goal)
         return s, g
 
     def td_features(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -208,21 +214,59 @@ class ReplayNeighbourIndex:
             m = min(self.max_points, n_eps * T * 2)
             ep, t = draws.draw_transitions(n_eps, T, m)
             n_her = int(round(m * self.hindsight_fraction))
-        idx = (ep, t)
-        data = TensorDict({k: read_storage(storage, k, idx) for k in self.payload_keys}, [m])
-        if n_her:
-            goals = read_storage(
-                storage, self.achieved_goal_key, draws.draw_goal_times(ep[:n_her], t[:n_her], n_eps, T)
-            )
-            data.get(self.desired_goal_key)[:n_her] = goals
-        desired, achieved = data.get(self.desired_goal_key), data.get(self.state_goal_key)
-        data.set("goal_feature", self.goal_feature(desired, achieved))
-        s, gf = self.features(data.get(self.observation_key), desired, achieved)
-        self.index.build(s, gf, data)
-        self.is_hindsight = torch.arange(m) < n_her
+        goal_ep, goal_t = draws.draw_goal_times(ep[:n_her], t[:n_her], n_eps, T) if n_her else (ep[:0], t[:0])
+        self._last_build = {
+            "ep": ep.to(torch.int32), "t": t.to(torch.int32),
+            "goal_ep": goal_ep.to(torch.int32), "goal_t": goal_t.to(torch.int32),
+            "normalizer": {k: v.detach().clone() for k, v in self.normalizer.state_dict().items()},
+        }
+        self._build_from(storage, ep, t, goal_ep, goal_t)
         self.version += 1
         self.last_build_s = time.perf_counter() - t0
         logger.debug("HCG index rebuilt: %d points, %d clusters, %.2fs", m, self.index.num_clusters, self.last_build_s)
+
+    def _build_from(self, storage: Any, ep: torch.Tensor, t: torch.Tensor, goal_ep: torch.Tensor,
+                    goal_t: torch.Tensor, normalizer: GoalFeatureNormalizer | None = None) -> None:
+        """Builds the index from the stored rows ``(ep, t)``, the first ``len(goal_ep)`` of
+        them under the hindsight goals read at ``(goal_ep, goal_t)``."""
+        ep, t, goal_ep, goal_t = (x.long() for x in (ep, t, goal_ep, goal_t))
+        m, n_her = ep.shape[0], goal_ep.shape[0]
+        data = TensorDict({k: read_storage(storage, k, (ep, t)) for k in self.payload_keys}, [m])
+        if n_her:
+            data.get(self.desired_goal_key)[:n_her] = read_storage(storage, self.achieved_goal_key, (goal_ep, goal_t))
+        desired, achieved = data.get(self.desired_goal_key), data.get(self.state_goal_key)
+        data.set("goal_feature", self.goal_feature(desired, achieved))
+        s, gf = self.features(data.get(self.observation_key), desired, achieved, normalizer=normalizer)
+        self.index.build(s, gf, data)
+        self.is_hindsight = torch.arange(m) < n_her
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """What rebuilds this index exactly (:meth:`load_state_dict`): the stored rows and
+        hindsight-goal rows its last build read and the normaliser's statistics then (not
+        the built FAISS index, which is derived from them deterministically), its
+        generator's state, its version. Tensors and numbers only."""
+        return {
+            "version": self.version,
+            "generator": self.generator.get_state() if self.generator is not None else None,
+            "last_build": self._last_build,
+        }
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict[str, Any], replay_buffer: TensorDictReplayBuffer) -> None:
+        """Restores :meth:`state_dict`, rebuilding the index from ``replay_buffer``'s rows as
+        the last build read them (the same index, provided those rows were not overwritten
+        since: a buffer that wrapped around gives the index of the rows it now holds)."""
+        if self.generator is not None and state.get("generator") is not None:
+            self.generator.set_state(state["generator"])
+        self.version = int(state.get("version", 0))
+        build = state.get("last_build")
+        if not build:
+            return
+        normalizer = copy.deepcopy(self.normalizer)
+        normalizer.load_state_dict(build["normalizer"])
+        self._last_build = build
+        self._build_from(replay_buffer.storage, build["ep"], build["t"], build["goal_ep"], build["goal_t"], normalizer)
 
     def _whole_buffer(self, n_eps: int, T: int) -> tuple[torch.Tensor, torch.Tensor, int]:
         """``(ep, t, n_her)`` of the ``max_points=None`` set: ``n_her`` hindsight points first

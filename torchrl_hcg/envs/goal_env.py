@@ -34,6 +34,7 @@ from torchrl.envs import Compose, DoubleToFloat, EnvBase, GymEnv, StepCounter, T
 from torchrl.envs.libs.gym import default_info_dict_reader
 
 from torchrl_hcg.envs.point_mass import PointMassGoalEnv, done_spec
+from torchrl_hcg.envs.reset_state import ReplayableReset
 
 __all__ = [
     "GOAL_TASKS",
@@ -193,7 +194,7 @@ class _IsSuccessReader(default_info_dict_reader):
         return tensordict
 
 
-class GoalGymEnv(EnvBase):
+class GoalGymEnv(ReplayableReset, EnvBase):
     """One or several gymnasium goal envs stepped in this process, with the library's key layout.
 
     The same entries, dtypes, shapes and values as ``GymEnv`` + ``DoubleToFloat`` +
@@ -303,7 +304,17 @@ class GoalGymEnv(EnvBase):
         return out
 
     # ------------------------------------------------------------------ EnvBase API
+    def _rng_state(self) -> list[dict]:
+        return [env.unwrapped.np_random.bit_generator.state for env in self._envs]
+
+    def _set_rng_state(self, state: list[dict]) -> None:
+        if len(state) != len(self._envs):
+            raise ValueError(f"a reset state of {len(state)} envs cannot be restored into {len(self._envs)} envs.")
+        for env, s in zip(self._envs, state):
+            env.unwrapped.np_random.bit_generator.state = s
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        self._snapshot_reset()  # a checkpoint after this reset can make it again (ReplayableReset)
         seed = kwargs.pop("seed", None)
         mask = None
         if tensordict is not None and "_reset" in tensordict:

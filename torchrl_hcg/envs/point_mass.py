@@ -16,6 +16,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from torchrl_hcg.envs.reset_state import ReplayableReset
 from torchrl_hcg.envs.rewards import PointMassReward
 
 __all__ = ["PointMassGoalEnv"]
@@ -37,7 +38,7 @@ def done_spec(batch_size: Sequence[int], device: torch.device | str | None) -> C
     )
 
 
-class PointMassGoalEnv(EnvBase):
+class PointMassGoalEnv(ReplayableReset, EnvBase):
     """Batched 2-D point mass that must reach a goal in the box ``[-1, 1]^2``.
 
     Dynamics (kinematic): ``pos <- clip(pos + action_scale * clip(action, -1, 1), -1, 1)``.
@@ -151,7 +152,14 @@ class PointMassGoalEnv(EnvBase):
         )
         return (2 * u - 1) * self.BOX
 
+    def _rng_state(self) -> torch.Tensor:
+        return self.rng.get_state()
+
+    def _set_rng_state(self, state: torch.Tensor) -> None:
+        self.rng.set_state(state)
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._snapshot_reset()  # a checkpoint after this reset can make it again (ReplayableReset)
         bs = self.batch_size
         pos = self._uniform()
         goal = self._uniform()

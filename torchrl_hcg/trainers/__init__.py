@@ -1,4 +1,5 @@
 from torchrl_hcg.trainers.builder import REPLAY_KINDS, build_trainer, register_replay_kind, validate_config
+from torchrl_hcg.trainers.config import RecipeConfig, merge_config, register_configs
 from torchrl_hcg.trainers.ddpg import Counters, GoalDDPGTrainer, LoopConfig, resume_seed, split_episodes
 
 __all__ = [
@@ -6,7 +7,10 @@ __all__ = [
     "GoalDDPGTrainer",
     "LoopConfig",
     "REPLAY_KINDS",
+    "RecipeConfig",
     "build_trainer",
+    "merge_config",
+    "register_configs",
     "register_replay_kind",
     "resume_seed",
     "split_episodes",

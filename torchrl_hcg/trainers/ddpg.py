@@ -189,6 +189,11 @@ def evaluate_episodes(env: EnvBase, policy: Callable, horizon: int, episodes: in
     }
 
 
+def _is_multi(collector: Any) -> bool:
+    """Whether ``collector`` runs its envs in worker processes (TorchRL's multi collectors)."""
+    return getattr(collector, "num_workers", None) is not None and hasattr(collector, "map_fn")
+
+
 def resume_seed(seed: int, episodes: int) -> int:
     """The seed of a run's training envs after resuming at ``episodes`` collected episodes:
     a fixed function of both, so a resume is reproducible and does not restart the
@@ -236,11 +241,14 @@ class GoalDDPGTrainer:
     last step), logs, and writes a checkpoint from which :meth:`load_checkpoint` resumes
     with the same counters, buffer contents, sampler state, RNG states and evaluation
     env generator (so a resumed run evaluates on the episodes an uninterrupted one
-    would). The training envs' generators live in the collector (worker processes for
-    several workers) and are not saved: on resume they are reseeded from ``seed`` and
-    the number of episodes collected (:func:`resume_seed`), so a resumed run does not
-    replay the goals of its first episodes; its training episodes are therefore not
-    bit-identical to an uninterrupted run's.
+    would). The training envs live in the collector (worker processes for several
+    workers); the checkpoint holds the random state their last reset started from and
+    the workers' torch generators (:class:`~torchrl_hcg.envs.reset_state.ReplayableReset`),
+    and a resume puts them back and resets the envs, so the resumed run collects the
+    uninterrupted run's episodes with its exploration noise. Envs that do not record it
+    (or a checkpoint from before) are reseeded from ``seed`` and the number of episodes
+    collected (:func:`resume_seed`) instead, so that a resume does not replay the goals
+    of the run's first episodes.
 
     Args:
         collector: an iterable TorchRL collector yielding ``episodes_per_cycle·T`` steps.
@@ -259,7 +267,8 @@ class GoalDDPGTrainer:
         run_dir: where checkpoints and the plot go.
         on_cycle, on_epoch: callbacks (progress bars live in recipes).
         seed: the run's seed; with it, :meth:`load_checkpoint` reseeds the collector's
-            envs (see above). ``None`` leaves them as built.
+            envs when the checkpoint holds no reset state for them (see above). ``None``
+            leaves them as built.
         eval_seed: reseed ``eval_env`` with it before every evaluation (the same episodes
             each time); ``None`` lets its generator run on (and saves it in checkpoints).
         hooks: :data:`TrainerHook` objects, each implementing any of
@@ -517,7 +526,45 @@ class GoalDDPGTrainer:
             },
             "hooks": [hook.state_dict() if isinstance(hook, StatefulHook) else None for hook in self.hooks],
             "eval_env_rng": self._eval_rng_state(),
+            "collector_envs": self._collector_env_states(),
         }
+
+    def _collector_env_states(self) -> dict | None:
+        """The random state the training envs' last reset started from, per collector worker
+        (:class:`~torchrl_hcg.envs.reset_state.ReplayableReset`): with it a resume makes the
+        same next episodes as the uninterrupted run. ``None`` for envs that do not record it
+        (the resume then reseeds them, :func:`resume_seed`)."""
+        c = self.collector
+        try:
+            if _is_multi(c):  # worker processes: each its env and its own torch generator
+                states, process_rng = c.map_fn("env.last_reset_state"), True
+            else:  # the envs run in this process, whose torch generator is saved under "rng"
+                states, process_rng = [c.cascade_execute("env.last_reset_state")], False
+        except Exception as err:  # noqa: BLE001 - an env without the method, whatever the collector raises
+            logger.debug("collector envs record no reset state (%s): a resume reseeds them", err)
+            return None
+        if any(s is None for s in states):
+            return None
+        return {"workers": states, "process_rng": process_rng}
+
+    def _rewind_collector(self, saved: dict | None) -> bool:
+        """Puts the collector's envs (and workers' torch generators) back to the state their
+        last reset started from and resets them: the next episodes are the uninterrupted
+        run's. Returns ``False`` (nothing done) when ``saved`` does not fit this collector."""
+        c = self.collector
+        if not saved or not saved.get("workers"):
+            return False
+        states = saved["workers"]
+        multi = _is_multi(c)
+        if multi != bool(saved.get("process_rng")) or len(states) != (c.num_workers if multi else 1):
+            return False
+        if multi:
+            c.map_fn("env.rewind_reset", list_of_args=[(s,) for s in states],
+                     list_of_kwargs=[{"process_rng": True}] * len(states))
+        else:
+            c.cascade_execute("env.rewind_reset", states[0], process_rng=False)
+        c.reset()
+        return True
 
     def _eval_rng_state(self) -> dict | None:
         try:
@@ -557,6 +604,10 @@ class GoalDDPGTrainer:
                 hook.load_state_dict(hs)
         if state.get("eval_env_rng") is not None:
             set_env_rng_state(self.eval_env, state["eval_env_rng"])
+        # the training envs back to their state at the save (their next episodes are the saved run's)
+        self._collector_rewound = self._rewind_collector(state.get("collector_envs"))
+        if self._collector_rewound:
+            self._iter = None
 
     def save_checkpoint(self, path: str | Path) -> Path:
         """Writes a new checkpoint generation of the trainer state and the replay buffer's
@@ -618,7 +669,9 @@ class GoalDDPGTrainer:
             gen, _ = CheckpointDir(run_dir).find(check)
         self.load_state_dict(states[gen])
         self._checkpoint_generation = gen
-        if self.seed is not None and hasattr(self.collector, "set_seed"):
+        if self._collector_rewound:
+            logger.info("training envs put back to their state at the checkpoint (an exact resume)")
+        elif self.seed is not None and hasattr(self.collector, "set_seed"):
             new_seed = resume_seed(self.seed, self.counters.episodes)
             self.collector.set_seed(new_seed)
             if hasattr(self.collector, "reset"):

@@ -30,6 +30,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from torchrl_hcg.trainers.builder import build_trainer, validate_config
 from torchrl_hcg.trainers.checkpoint import GENERATIONS, POINTER, CheckpointDir, atomic_write_text
+from torchrl_hcg.trainers.config import RecipeConfig
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer
 from torchrl_hcg.trainers.runlock import RunLock
 from torchrl_hcg.utils.run_logger import RunLogger
@@ -122,10 +123,30 @@ def _plain(node: Any) -> Any:
     return node
 
 
-def check_resume_overrides(saved: DictConfig, overrides: Sequence[str]) -> DictConfig:
+def _leaves(node: Any, prefix: str = "") -> dict[str, Any]:
+    """Dotted leaf keys of a (plain) nested dict and their values."""
+    if isinstance(node, dict):
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            out.update(_leaves(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+def check_resume_overrides(
+    saved: DictConfig, overrides: Sequence[str], composed: DictConfig | None = None
+) -> DictConfig:
     """The command-line ``overrides`` of a resume as a config, once each either sets a field
     of :data:`RESUME_SAFE_FIELDS` or repeats the run's ``saved`` value (a relaunched sweep
     passes its whole command line again).
+
+    A config-group choice on the command line (``scale=w2``) is no field: what it sets is
+    checked in ``composed``, the config the command composed, where every field that differs
+    from the schema's default without an explicit override of its own came from the chosen
+    presets; each must equal the run's saved value. So the run's own command, presets
+    included, resumes it, and a preset that would change the run is refused. (A preset whose
+    fields are all overridden or at their defaults changes nothing and passes; the resumed run
+    is the saved one either way.)
 
     Raises:
         ValueError: listing every override that would change another field (the env, the
@@ -141,7 +162,11 @@ def check_resume_overrides(saved: DictConfig, overrides: Sequence[str]) -> DictC
         ...     print(str(err).splitlines()[1:3])
         ['  env.name: B (the run has A)', '  seed: 1 (the run has 0)']
     """
+    schema = OmegaConf.structured(RecipeConfig)
     items = [o for o in overrides if _override_key(o)[0].split(".")[0] not in (*_RUN_SELECTORS, "hydra")]
+    # a group choice ("scale=w2": no dot, not a field of the schema) selects presets: checked below
+    groups = [o for o in items if "." not in _override_key(o)[0] and _override_key(o)[0] not in schema]
+    items = [o for o in items if o not in groups]
     parsed = _parse_overrides(items)
     cli = OmegaConf.create({})
     for key, form, value in parsed:
@@ -163,6 +188,18 @@ def check_resume_overrides(saved: DictConfig, overrides: Sequence[str]) -> DictC
             refused.append(f"  {key}: {new!r} (not in the run's config)")
         elif new != old:
             refused.append(f"  {key}: {new} (the run has {old})")
+    if composed is not None and groups:
+        explicit = {key for key, _, _ in parsed}
+        defaults = _leaves(OmegaConf.to_container(schema, resolve=False))
+        for key, new in _leaves(OmegaConf.to_container(composed, resolve=False)).items():
+            if key in explicit or _is_safe(key) or key.split(".")[0] in (*_RUN_SELECTORS, "hydra"):
+                continue
+            if key in defaults and new == defaults[key]:
+                continue
+            old = _plain(OmegaConf.select(saved, key, default=missing))
+            if old is missing or new != old:
+                what = "not in the run's config" if old is missing else f"the run has {old}"
+                refused.append(f"  {key}: {new} (from {', '.join(groups)}) ({what})")
     if refused:
         raise ValueError(
             "A resume continues the run as it was configured; these overrides would change it:\n"
@@ -193,7 +230,7 @@ def resolve_run(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> tuple[Dic
         FileExistsError: a fresh run into a folder holding a run.
         FileNotFoundError: ``resume=PATH`` names no run folder or one without a checkpoint.
     """
-    validate_config(cfg)
+    cfg = validate_config(cfg)
     overwrite = bool(cfg.get("overwrite") or False)
     resume = cfg.get("resume")
     if overwrite and resume:
@@ -219,10 +256,9 @@ def resolve_run(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> tuple[Dic
     if not CheckpointDir(run_dir).exists():
         raise FileNotFoundError(f"resume={resume}: {run_dir} holds no checkpoint to continue from")
     saved = OmegaConf.load(run_dir / "config.yaml")
-    cli = check_resume_overrides(saved, cli_overrides)
+    cli = check_resume_overrides(saved, cli_overrides, composed=cfg)
     cfg = OmegaConf.merge(saved, cli, {"resume": str(run_dir), "overwrite": False, "logger": {"run_dir": str(run_dir)}})
-    validate_config(cfg)
-    return cfg, run_dir
+    return validate_config(cfg), run_dir
 
 
 def _clear_run(run_dir: Path) -> None:
@@ -282,7 +318,7 @@ def train_from_config(
     on_cycle: Callable | None = None,
     on_epoch: Callable | None = None,
 ) -> list[dict]:
-    """Trains one run as ``cfg`` says (see ``recipes/config/ddpg_hcg.yaml``) and returns the
+    """Trains one run as ``cfg`` says (the schema: :mod:`torchrl_hcg.trainers.config`) and returns the
     per-epoch metrics. ``on_start(run_cfg, trainer)`` is called once the run's config is
     resolved and its checkpoint loaded (a resume's config is the saved one: drive progress
     bars from it), ``on_cycle(trainer)`` and ``on_epoch(trainer, metrics)`` after every
@@ -300,6 +336,7 @@ def train_from_config(
         ~torchrl_hcg.trainers.runlock.RunLockedError: another process holds the folder.
         ~torchrl_hcg.trainers.finite.NonFiniteError: a NaN/inf stopped the run.
     """
+    cfg = validate_config(cfg)  # the schema's defaults, types and choices (torchrl_hcg/trainers/config.py)
     resolve_run(cfg, cli_overrides)  # every refusal before the folder is created
     auto = cfg.get("resume") == "auto"
     with RunLock(run_folder(cfg)):
@@ -399,8 +436,7 @@ def load_run(
     cfg = OmegaConf.merge(OmegaConf.load(run_dir / "config.yaml"), OmegaConf.from_dotlist(list(overrides)))
     cfg.resume = None
     cfg.overwrite = False
-    validate_config(cfg)
-    trainer = build_trainer(cfg)
+    trainer = build_trainer(validate_config(cfg))
     try:
         trainer.load_checkpoint(run_dir)
     except Exception:
