@@ -1,7 +1,7 @@
 seed: 0
 device: cpu
 threads: 1
-resume: null
+resume: hcg_off/seed0
 env:
   name: FetchPush-v4
   num_workers: 2
@@ -82,5 +82,5 @@ logger:
   - wandb
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: runs23/FetchPush-v4/hcg_off/seed0
+  run_dir: hcg_off/seed0
   progress: false
