@@ -336,6 +336,7 @@ class CHERSampler(HERSampler):
         ep, t = self.draw_transitions(num_episodes, horizon, n)
         mask = self.draw_mask(n)
         her_goals = self.hindsight_goals(storage, ep, t, num_episodes, horizon)
+        mask = mask.to(her_goals.device)  # cpu draws, the storage's device (HERSampler.sample)
         desired = read_storage(storage, self.desired_goal_key, (ep, t))
         goals = torch.where(mask.unsqueeze(-1), her_goals, desired.to(her_goals.dtype))
         achieved = read_storage(storage, self.proximity_achieved_goal_key, (ep, t))

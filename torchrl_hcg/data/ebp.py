@@ -365,6 +365,7 @@ class EBPSampler(HERSampler):
         t = self._randint(horizon, batch_size)
         mask = self.draw_mask(batch_size)
         goals = self.hindsight_goals(storage, ep, t, num_episodes, horizon)
+        mask = mask.to(goals.device)  # cpu draws, the storage's device (HERSampler.sample)
         info = {self.goal_key: goals, self.mask_key: mask}
         self.last_draw = dict(info)
         return (ep, t), info

@@ -158,12 +158,13 @@ class HCGSampler(HERSampler):
         else:
             mask = self.draw_mask(batch_size)
             goals = super().hindsight_goals(storage, ep, t, num_episodes, horizon)
+            mask = mask.to(goals.device)  # cpu draws, the storage's device (HERSampler.sample)
             if self.candidate_pool == "pool":
                 # HER future until the first fit; p_he counts every row under the goal it carries
                 original = read_storage(storage, self.desired_goal_key, (ep, t))
                 self._count_hindsight(storage, ep, t, torch.where(mask.unsqueeze(-1), goals, original))
             else:
-                sel = mask.nonzero().squeeze(-1)
+                sel = mask.nonzero().squeeze(-1).cpu()
                 if sel.numel():
                     if curriculum:
                         goals[sel] = self.curriculum_goals(storage, ep[sel], t[sel], horizon)
@@ -182,9 +183,14 @@ class HCGSampler(HERSampler):
         ag = read_storage(storage, self.state_goal_key, (ep, t))
         feat = self.index.goal_feature(cand, ag.unsqueeze(1).expand_as(cand))
         logw = self.log_weights(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
-        weights = torch.softmax(logw.double(), -1).float()
-        choice = torch.multinomial(weights, 1, generator=self._generator()).squeeze(-1)
+        choice = self._resample(logw)
         return cand[torch.arange(B), choice]
+
+    def _resample(self, logw: torch.Tensor) -> torch.Tensor:
+        """One SIR draw per row of log weights ``[B, C]``: ``LongTensor[B]`` on the cpu, drawn
+        with the sampler's (cpu) generator wherever the weights were computed."""
+        weights = torch.softmax(logw.double(), -1).float()
+        return torch.multinomial(weights.cpu(), 1, generator=self._generator()).squeeze(-1)
 
     def pool_candidate_goals(
         self, storage: TensorStorage, ep: torch.Tensor, t: torch.Tensor, num_episodes: int, horizon: int
@@ -240,8 +246,7 @@ class HCGSampler(HERSampler):
         # 1 - relabel_prob (0.2 for replay_k 4; 0.5 for replay_k 1, the paper's transitions
         # stored "twice"), as in HER, instead of 1/C
         logw[:, 0] = logw[:, 0] + self._original_log_prior(C)
-        weights = torch.softmax(logw.double(), -1).float()
-        choice = torch.multinomial(weights, 1, generator=self._generator()).squeeze(-1)
+        choice = self._resample(logw)
         goals = cand[torch.arange(B), choice]
         mask = (goals != cand[:, 0]).any(-1)
         return goals, mask, self.pool_sources()[choice]
@@ -289,7 +294,7 @@ class HCGSampler(HERSampler):
         far (the proposal): resampling then moves the drawn goals toward ``p_{i+1}``.
         ``"density"``: ``log p_{i+1}(g̃)``, which also sharpens toward the GMM's modes.
         """
-        lp = self._component_log_probs(goal_features.float())  # [N, K]
+        lp = self._component_log_probs(goal_features.to(self.curriculum.device, torch.float32))  # [N, K]
         log_target = torch.logsumexp(lp + self.curriculum.cluster_weights.clamp_min(1e-30).log(), -1)
         if self.weighting == "density":
             return log_target
@@ -310,7 +315,7 @@ class HCGSampler(HERSampler):
             },
             [ep.shape[0]],
         )
-        clusters = self.index.assign(td)
+        clusters = self.index.assign(td).cpu()  # the counts live on the cpu, with the curriculum's statistics
         k = self.index.index.num_clusters
         if self._he_counts is None or self._he_counts.numel() != k:
             self._he_counts = torch.zeros(k, dtype=torch.long)

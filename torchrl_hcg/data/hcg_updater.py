@@ -194,7 +194,7 @@ class HCGUpdater:
         points = self.index.index.payload[pick]
         eligible = self.index.is_hindsight[pick] if self.p_ve_points == "hindsight" else torch.ones(n, dtype=torch.bool)
         if self.loss is not None:
-            valid = self.loss.validity(points, exclude=pick)
+            valid = self.loss.validity(points, exclude=pick).cpu()  # on the learner's device; picks are cpu
             self._stats["hcg/valid_fraction"] = valid.float().mean().item()
             keep = valid & eligible
             if int(keep.sum()) < self.min_valid:

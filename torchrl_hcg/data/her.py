@@ -90,6 +90,9 @@ class HERSampler(Sampler):
     ``TensorDictReplayBuffer(prefetch=N)`` each of the N sampling threads hands over its own
     draw and never one of a neighbouring batch. All randomness uses the buffer's generator
     (``TensorDictReplayBuffer(generator=...)``), so a seeded buffer gives identical batches.
+    Devices: the draws (indices, mask) are made on the generator's device, the cpu; the goals
+    are read from the storage on its device (a GPU storage is indexed with cpu indices) and
+    the mask is moved there, so a batch is the same on every device.
 
     Args:
         strategy: one of ``"future"``, ``"final"``, ``"episode"``, ``"random"``.
@@ -219,6 +222,7 @@ class HERSampler(Sampler):
         ep, t = self.draw_transitions(num_episodes, horizon, batch_size)
         mask = self.draw_mask(batch_size)
         goals = self.hindsight_goals(storage, ep, t, num_episodes, horizon)
+        mask = mask.to(goals.device)  # drawn on the generator's device (cpu), used with the storage's
         info = {self.goal_key: goals, self.mask_key: mask}
         self.last_draw = dict(info)
         return (ep, t), info
@@ -238,6 +242,7 @@ class HERSampler(Sampler):
         mask = self.draw_mask(num_samples)
         out = episodes[ep, t]
         goals = episodes.get(self.achieved_goal_key)[gep, gt]
+        mask = mask.to(goals.device)
         out.set(self.desired_goal_key, torch.where(mask.unsqueeze(-1), goals, out.get(self.desired_goal_key)))
         return out
 

@@ -119,7 +119,9 @@ class HERRelabel(Transform):
                 f"Hindsight goals of shape {tuple(goals.shape)} do not match {self.desired_goal_key!r} "
                 f"of shape {tuple(desired.shape)}."
             )
-        goal = torch.where(mask.unsqueeze(-1), goals.to(desired.dtype), desired)
+        # the draw's mask may come from a cpu generator while the batch lives on the storage's device
+        mask = mask.to(desired.device)
+        goal = torch.where(mask.unsqueeze(-1), goals.to(desired.device, desired.dtype), desired)
         tensordict.set(self.desired_goal_key, goal)
         tensordict.set(self.next_desired_goal_key, goal)
         reward = self.reward_fn(tensordict.get(self.achieved_goal_key), goal)

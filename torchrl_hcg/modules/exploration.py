@@ -12,7 +12,9 @@ class GaussianEpsilonExploration(TensorDictModuleBase):
     ``a ← U(-max_action, max_action)`` (baselines' ``_random_action`` mixing).
 
     Active only under ``ExplorationType.RANDOM`` (the collector's default); under
-    ``set_exploration_type(ExplorationType.DETERMINISTIC)`` it passes actions through.
+    ``set_exploration_type(ExplorationType.DETERMINISTIC)`` it passes actions through. The
+    noise is drawn on ``generator``'s device (the cpu, torch's global generator, by default)
+    and moved to the action's device.
 
     Examples:
         >>> import torch
@@ -52,13 +54,15 @@ class GaussianEpsilonExploration(TensorDictModuleBase):
             return tensordict
         action = tensordict.get(self.action_key)
         g = self.generator
-        noise = torch.randn(action.shape, generator=g, dtype=action.dtype, device=action.device)
+        # drawn on the generator's device (torch's cpu generator by default) and moved to the
+        # action's: a GPU policy explores with the same noise as a cpu one, and the noise's
+        # state is the cpu generator's, which checkpoints hold
+        draw = {"dtype": action.dtype, "device": g.device if g is not None else torch.device("cpu")}
+        noise = torch.randn(action.shape, generator=g, **draw).to(action.device)
         action = (action + self.noise_eps * self.max_action * noise).clamp(-self.max_action, self.max_action)
         lead = action.shape[:-1]
-        use_random = torch.rand(lead, generator=g, device=action.device) < self.random_eps
-        random_action = (
-            torch.rand(action.shape, generator=g, dtype=action.dtype, device=action.device) * 2 - 1
-        ) * self.max_action
+        use_random = torch.rand(lead, generator=g, device=draw["device"]).to(action.device) < self.random_eps
+        random_action = (torch.rand(action.shape, generator=g, **draw).to(action.device) * 2 - 1) * self.max_action
         action = torch.where(use_random.unsqueeze(-1), random_action, action)
         tensordict.set(self.action_key, action)
         return tensordict

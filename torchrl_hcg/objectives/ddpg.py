@@ -22,17 +22,22 @@ REDUCTIONS = ("mean", "sum", "none")
 PRECISIONS = ("fp32", "bf16", "auto")
 
 
-def resolve_precision(name: str) -> torch.dtype:
+def resolve_precision(name: str, device: torch.device | str = "cpu") -> torch.dtype:
     """The matmul dtype of the update for an ``optim.precision`` value: ``"fp32"``,
-    ``"bf16"``, or ``"auto"`` (bf16 where the CPU has native bf16, i.e. AMX or
-    AVX-512-BF16 (:func:`~torchrl_hcg.objectives.hcg.native_bf16`), fp32 elsewhere).
+    ``"bf16"``, or ``"auto"`` (for a cpu learner, bf16 where the CPU has native bf16, i.e. AMX
+    or AVX-512-BF16 (:func:`~torchrl_hcg.objectives.hcg.native_bf16`), fp32 elsewhere; for a
+    GPU learner fp32: bf16 on a GPU is asked for with ``"bf16"``).
 
     Examples:
         >>> resolve_precision("fp32"), resolve_precision("bf16")
         (torch.float32, torch.bfloat16)
+        >>> resolve_precision("auto", device="cuda")
+        torch.float32
     """
     if name not in PRECISIONS:
         raise ValueError(f"precision={name!r} is unknown; expected one of {list(PRECISIONS)}.")
+    if name == "auto" and torch.device(device).type != "cpu":
+        return torch.float32
     if name == "auto":
         from torchrl_hcg.objectives.hcg import native_bf16  # hcg imports this module
 
@@ -205,8 +210,12 @@ class GoalDDPGLoss(DDPGLoss):
         if matmul_dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"matmul_dtype must be torch.float32 or torch.bfloat16, got {matmul_dtype}.")
         self.matmul_dtype = matmul_dtype
-        device = next(iter(self.actor_network_params.values(True, True))).device
-        self._amp_device = device.type
+
+    @property
+    def _amp_device(self) -> str:
+        """The device type of the networks' parameters (where autocast applies), read at each
+        call: a loss moved with ``.to(device)`` autocasts there."""
+        return next(iter(self.actor_network_params.values(True, True))).device.type
 
     def compile_networks(self, **compile_kwargs) -> None:
         """Calls the networks through ``torch.compile`` wrappers (forward and, through

@@ -33,10 +33,11 @@ def native_bf16() -> bool:
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
 
 
-def resolve_neighbour_dtype(name: str) -> torch.dtype:
+def resolve_neighbour_dtype(name: str, device: torch.device | str = "cpu") -> torch.dtype:
     """The dtype of the neighbours' forward passes for a config value.
 
-    ``"auto"`` is bf16 where :func:`native_bf16` holds and fp32 elsewhere;
+    ``"auto"`` is, for a cpu learner, bf16 where :func:`native_bf16` holds and fp32
+    elsewhere, and fp32 for a GPU learner (``"bfloat16"`` asks for bf16 there);
     ``"bfloat16"`` and ``"float32"`` are taken as they are.
 
     Examples:
@@ -44,9 +45,13 @@ def resolve_neighbour_dtype(name: str) -> torch.dtype:
         torch.float32
         >>> resolve_neighbour_dtype("auto") in (torch.float32, torch.bfloat16)
         True
+        >>> resolve_neighbour_dtype("auto", device="cuda")
+        torch.float32
     """
     if name not in NEIGHBOUR_DTYPES:
         raise ValueError(f"neighbour_dtype={name!r} is unknown; expected one of {list(NEIGHBOUR_DTYPES)}.")
+    if name == "auto" and torch.device(device).type != "cpu":
+        return torch.float32
     if name == "auto":
         return torch.bfloat16 if native_bf16() else torch.float32
     return {"bfloat16": torch.bfloat16, "float32": torch.float32}[name]
@@ -94,10 +99,10 @@ class HCGDDPGLoss(GoalDDPGLoss):
         min_neighbours: the bound applies (and a point counts as valid for the curriculum)
             only with at least this many neighbours.
         use_bound: False gives the plain DDPG target (ablation) while still logging F.
-        neighbour_dtype: ``torch.bfloat16`` runs the neighbours' forward passes under CPU
-            autocast (see ``benchmarks/hcg_overhead.py`` for its error against fp32); it pays
-            only on a CPU with native bf16, which :func:`resolve_neighbour_dtype` ``("auto")``
-            checks.
+        neighbour_dtype: ``torch.bfloat16`` runs the neighbours' forward passes under
+            autocast on the networks' device (see ``benchmarks/hcg_overhead.py`` for its error
+            against fp32); on a CPU it pays only with native bf16, which
+            :func:`resolve_neighbour_dtype` ``("auto")`` checks.
         **kwargs: passed to :class:`~torchrl_hcg.objectives.GoalDDPGLoss`.
 
     Examples:
@@ -175,7 +180,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
 
     def _autocast(self):
         if self.neighbour_dtype is torch.bfloat16:
-            return torch.autocast("cpu", dtype=torch.bfloat16)
+            return torch.autocast(self._amp_device, dtype=torch.bfloat16)  # the networks' device type
         return contextlib.nullcontext()
 
     @torch.no_grad()

@@ -252,10 +252,12 @@ class HCGValueEstimator(ClippedTD0Estimator):
     def neighbour_values(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Cached ``(Q'(s^i, g^i, π'(s^i, g^i)), Q'(s^i, g^i, a^i))`` of indexed points ``idx``."""
         m = self.index.num_points
-        if self._values_version != self.index.version or self._values_ok is None or self._values_ok.numel() != m:
-            self._values_pi = torch.zeros(m)
-            self._values_a = torch.zeros(m)
-            self._values_ok = torch.zeros(m, dtype=torch.bool)
+        if (self._values_version != self.index.version or self._values_ok is None or self._values_ok.numel() != m
+                or self._values_ok.device != idx.device):
+            # the cache lives where the queries' results do (the learner's device)
+            self._values_pi = torch.zeros(m, device=idx.device)
+            self._values_a = torch.zeros(m, device=idx.device)
+            self._values_ok = torch.zeros(m, dtype=torch.bool, device=idx.device)
             self._values_version = self.index.version
         need = idx[~self._values_ok[idx]].unique()
         if need.numel():
@@ -274,14 +276,14 @@ class HCGValueEstimator(ClippedTD0Estimator):
         (Eq. 4), ``bound`` (Eq. 6's second case), ``unfamiliar`` and the neighbours' ``mask``
         ``[B, n]``."""
         if self.index.is_empty:
-            none = torch.zeros(q_policy.shape, dtype=torch.bool)
+            none = torch.zeros(q_policy.shape, dtype=torch.bool, device=q_policy.device)
             return {"value": q_policy, "q_policy": q_policy, "replaced": none, "has_neighbours": none,
                     "F": torch.full_like(q_policy, float("inf")), "bound": torch.full_like(q_policy, float("-inf")),
                     "mask": none.unsqueeze(-1)}
         nb = self.index.query(next_tensordict, gather=False)
         mask, ids, dist = nb["mask"], nb["index"], nb["distance"]
-        q_nb_pi = torch.zeros(mask.shape)
-        q_nb_a = torch.zeros(mask.shape)
+        q_nb_pi = torch.zeros(mask.shape, device=q_policy.device)
+        q_nb_a = torch.zeros(mask.shape, device=q_policy.device)
         if mask.any():
             q_nb_pi[mask], q_nb_a[mask] = self.neighbour_values(ids[mask])
         has_nb = mask.any(-1)
@@ -322,17 +324,18 @@ class HCGValueEstimator(ClippedTD0Estimator):
         if not terms:
             return {}
         if "unfamiliar" not in terms:  # the index was empty
-            zero = torch.zeros(())
+            zero = torch.zeros((), device=terms["value"].device)
             return {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
         q_policy, F, bound, has_nb, mask = (terms[k] for k in ("q_policy", "F", "bound", "has_neighbours", "mask"))
         finite_F = F[has_nb & torch.isfinite(F)]
+        nan = torch.full((), float("nan"), device=F.device)
         return {
             "hcg/replaced_fraction": terms["replaced"].float().mean(),
             "hcg/neighbour_fraction": has_nb.float().mean(),
             "hcg/mean_neighbours": mask.sum(-1).float().mean(),
-            "hcg/mean_F": finite_F.mean() if finite_F.numel() else torch.tensor(float("nan")),
+            "hcg/mean_F": finite_F.mean() if finite_F.numel() else nan,
             "hcg/unfamiliar_fraction": terms["unfamiliar"].float().mean(),
-            "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else torch.tensor(float("nan")),
+            "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else nan,
         }
 
     @torch.no_grad()
@@ -343,7 +346,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         q_self, _ = self.target_values(points)
         nb = self.index.query(points, exclude=exclude, gather=False)
         mask = nb["mask"]
-        q_nb = torch.zeros(mask.shape)
+        q_nb = torch.zeros(mask.shape, device=q_self.device)
         if mask.any():
             q_nb[mask], _ = self.neighbour_values(nb["index"][mask])
         F = likelihood(q_self, q_nb, mask)

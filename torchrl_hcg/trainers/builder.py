@@ -30,7 +30,7 @@ from torchrl_hcg.envs import horizon as env_horizon
 from torchrl_hcg.modules import GaussianEpsilonExploration, make_goal_actor_critic
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss, resolve_precision
 from torchrl_hcg.objectives.hcg import HCGDDPGLoss, resolve_neighbour_dtype
-from torchrl_hcg.trainers.config import merge_config
+from torchrl_hcg.trainers.config import merge_config, resolve_device
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer, LoopConfig
 from torchrl_hcg.trainers.hcg import HCGHook
 
@@ -77,6 +77,11 @@ def validate_config(cfg: Any) -> DictConfig:
         T = env_horizon(name)
     except ValueError as err:
         raise ValueError(f"Config field env.name={name!r}: {err}") from err
+    if cfg.replay.storage == "memmap" and resolve_device(cfg.device).type != "cpu":
+        raise ValueError(
+            f"Config field replay.storage='memmap' with device={cfg.device!r}: TorchRL's memmap storage lives on the "
+            "cpu; use replay.storage=tensor (the buffer in GPU memory) or device=cpu."
+        )
     size, batch = cfg.replay.size, cfg.trainer.batch_size
     if size < T:
         raise ValueError(f"Config field replay.size={size} must hold at least one episode (T={T}).")
@@ -104,6 +109,8 @@ def validate_config(cfg: Any) -> DictConfig:
 
 
 EVAL_SEED_OFFSET = 10_000  # the evaluation env of a run with seed s is seeded s + 10_000
+#: the envs' device whatever ``cfg.device`` is: MuJoCo steps on the cpu
+ENV_DEVICE = "cpu"
 
 
 def seed_everything(seed: int) -> None:
@@ -184,6 +191,25 @@ def _is_plain_module(module: Any) -> bool:
     )
 
 
+def collector_devices(device: torch.device | str | None) -> dict[str, torch.device]:
+    """The device arguments of a TorchRL collector whose envs run on the cpu and whose
+    policy runs on ``device`` (the learner's): observations are moved to the policy's device,
+    actions back to the envs', and the collected steps are stored on ``device``. A cpu (or
+    ``None``) device gives none: TorchRL's defaults keep everything where it is, as before
+    the device field existed.
+
+    Examples:
+        >>> collector_devices("cpu")
+        {}
+        >>> {k: str(v) for k, v in collector_devices("cuda:1").items()}
+        {'env_device': 'cpu', 'policy_device': 'cuda:1', 'storing_device': 'cuda:1'}
+    """
+    if device is None or torch.device(device).type == "cpu":
+        return {}
+    device = torch.device(device)
+    return {"env_device": torch.device("cpu"), "policy_device": device, "storing_device": device}
+
+
 def make_collector(
     env_fn: Callable[[], EnvBase],
     policy: Any,
@@ -192,6 +218,7 @@ def make_collector(
     seed: int,
     *,
     direct_policy: bool = True,
+    device: torch.device | str | None = None,
 ):
     """A TorchRL collector: in-process for one worker, ``MultiSyncCollector`` for several.
 
@@ -200,7 +227,9 @@ def make_collector(
     ``frames_per_batch`` a multiple of ``n * T`` each batch holds whole episodes (all envs of a
     goal task truncate together at ``T``). ``direct_policy`` calls the policy's plain
     TensorDictModules without TensorDict dispatch (:class:`_DirectPolicy`, the same
-    computation and draws).
+    computation and draws). ``device`` is the policy's device (the learner's): with a GPU,
+    the envs stay on the cpu and the collector moves each step's observations to the policy
+    and its actions back, storing the steps on ``device`` (:func:`collector_devices`).
 
     Examples:
         >>> from tensordict.nn import TensorDictModule
@@ -216,14 +245,16 @@ def make_collector(
 
     if direct_policy and isinstance(policy, TensorDictModuleBase):
         policy = _DirectPolicy(policy)
+    devices = collector_devices(device)
     if num_workers == 1:
         collector = Collector(
-            env_fn, policy, frames_per_batch=frames_per_batch, total_frames=-1, auto_register_policy_transforms=False
+            env_fn, policy, frames_per_batch=frames_per_batch, total_frames=-1, auto_register_policy_transforms=False,
+            **devices,
         )
     else:
         collector = MultiSyncCollector(
             [env_fn] * num_workers, policy, frames_per_batch=frames_per_batch, total_frames=-1, cat_results="stack",
-            auto_register_policy_transforms=False,
+            auto_register_policy_transforms=False, **devices,
         )
     collector.set_seed(seed)
     return collector
@@ -239,6 +270,13 @@ def build_trainer(
 ) -> GoalDDPGTrainer:
     """Wires envs, networks, the replay kind, the loss and the loop from ``cfg``.
 
+    ``cfg.device`` is the learner's device (:func:`~torchrl_hcg.trainers.config.resolve_device`):
+    the networks and the normaliser, the replay storage (and so the relabelling and the
+    rewards, computed on sampled batches), the loss, the HCG curriculum and the neighbour
+    queries' results live there; the envs (MuJoCo) run on the cpu, the collector moves
+    observations to the policy and actions back, and the evaluation rollouts move each step
+    to the policy's device. Random draws use cpu generators on every device.
+
     Examples:
         >>> cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 2000},
         ...        "model": {"hidden": [32, 32]},
@@ -251,11 +289,12 @@ def build_trainer(
     cfg = validate_config(cfg)
     seed = int(cfg.seed)
     seed_everything(seed)
-    device = cfg.device
+    device = resolve_device(cfg.device)
+    logger.info("learner on %s (device=%s); envs on the cpu", device, cfg.device)
     name = cfg.env.name
     env_kwargs = dict(cfg.env.kwargs or {})
     T = int(env_kwargs.get("max_episode_steps") or env_horizon(name))
-    env_fn = _env_factory(name, seed, device, env_kwargs)
+    env_fn = _env_factory(name, seed, ENV_DEVICE, env_kwargs)
     probe = env_fn()
     spec = probe.observation_spec
     obs_dim = spec["observation"].shape[-1]
@@ -277,6 +316,8 @@ def build_trainer(
         norm_clip=cfg.model.norm_clip,
         clip_obs=cfg.model.clip_obs,
     )
+    actor.to(device)  # the critic shares the normaliser; the loss copies the parameters where they are
+    critic.to(device)
     reward_fn = make_reward_fn(name, **env_kwargs)
     ctx = {
         "actor": actor,
@@ -289,10 +330,11 @@ def build_trainer(
         "obs_dim": obs_dim,
         "goal_dim": goal_dim,
         "seed": seed,
+        "device": device,
     }
     parts = REPLAY_KINDS[cfg.replay.kind](cfg, ctx)
     precision = str(cfg.optim.precision)
-    matmul_dtype = resolve_precision(precision)
+    matmul_dtype = resolve_precision(precision, device)
     parts["loss"].set_precision(matmul_dtype)
     compile_update = bool(cfg.optim.compile)
     fused = cfg.optim.fused
@@ -315,6 +357,7 @@ def build_trainer(
             else None
         ),
         generator=generator,
+        device=device,
     )
     exploration = GaussianEpsilonExploration(
         noise_eps=cfg.explore.noise_eps,
@@ -334,9 +377,9 @@ def build_trainer(
     workers = int(cfg.env.num_workers)
     per_worker = int(cfg.env.envs_per_worker)
     # envs_per_worker > 1: one batched env per worker (one policy call per step for all)
-    collector_env_fn = env_fn if per_worker == 1 else _env_factory(name, seed, device, env_kwargs, per_worker)
-    collector = make_collector(collector_env_fn, behaviour, loop.episodes_per_cycle * T, workers, seed)
-    eval_env = make_eval_env(name, seed, device, env_kwargs, int(cfg.trainer.eval_envs),
+    collector_env_fn = env_fn if per_worker == 1 else _env_factory(name, seed, ENV_DEVICE, env_kwargs, per_worker)
+    collector = make_collector(collector_env_fn, behaviour, loop.episodes_per_cycle * T, workers, seed, device=device)
+    eval_env = make_eval_env(name, seed, ENV_DEVICE, env_kwargs, int(cfg.trainer.eval_envs),
                              cfg.trainer.eval_seed)
     return GoalDDPGTrainer(
         collector=collector,
@@ -360,6 +403,7 @@ def build_trainer(
         fused=fused,
         sample_block=bool(cfg.optim.sample_block),
         compile=compile_update,
+        device=device,
     )
 
 
@@ -370,7 +414,8 @@ def make_eval_env(
     across evaluations), or with ``eval_seed`` set, envs seeded from ``eval_seed`` alone, so
     every method and seed is evaluated on the same episodes. ``num_envs > 1`` batches them in
     one env of ``batch_size [num_envs]`` (``make_goal_env(num_envs=...)``: one policy call per
-    step for all)."""
+    step for all). ``device`` is the env's (outputs) device; :func:`build_trainer` runs it on the
+    cpu and moves each step to the policy's device."""
     base = seed + EVAL_SEED_OFFSET if eval_seed is None else int(eval_seed)
     return _env_factory(name, base, device, kwargs, None if num_envs == 1 else num_envs)()
 
@@ -471,14 +516,14 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
             num_candidates=h.num_candidates,
             candidate_pool=h.candidate_pool,
             pool_candidates=h.pool_candidates,
-            curriculum=ClusterSkewedGMM(alpha=float(h.alpha)),
+            curriculum=ClusterSkewedGMM(alpha=float(h.alpha), device=ctx["device"]),
         )
     else:
         sampler = HERSampler("future", replay_k=replay_k)
     eps2 = tied_eps2(h.lipschitz, h.radius) if h.eps2 is None else float(h.eps2)
     if h.eps2 is None:
         logger.info("hcg.eps2=null: eps2 = 1/(L*eps1) = 1/(%g*%g) = %g (tied to Eq. 5)", h.lipschitz, h.radius, eps2)
-    dtype = resolve_neighbour_dtype(h.neighbour_dtype)
+    dtype = resolve_neighbour_dtype(h.neighbour_dtype, ctx["device"])
     logger.info("HCG neighbours' forward passes in %s (hcg.neighbour_dtype=%s)", dtype, h.neighbour_dtype)
     loss = _ddpg_loss(
         cfg,

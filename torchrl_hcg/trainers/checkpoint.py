@@ -272,7 +272,12 @@ def dump_replay_buffer(rb: Any, path: str | os.PathLike) -> None:
         meta["total_shape"] = list(storage._total_shape)
         if rows:
             # a view of the filled rows; memmap() copies it file by file
-            storage._storage[:rows].memmap(path / "rows", copy_existing=True, robust_key=True)
+            filled = storage._storage[:rows]
+            if filled.device is not None and filled.device.type != "cpu":
+                # a GPU storage is written from a cpu copy: the files (and their meta.json) are the
+                # same whatever the device, and load into a cpu or a GPU buffer
+                filled = filled.cpu()
+            filled.memmap(path / "rows", copy_existing=True, robust_key=True)
     if writer.get("_generation") is not None:
         tensors["writer_generation"] = writer["_generation"]
     if getattr(rb, "_rng", None) is not None:

@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -43,6 +45,7 @@ from torchrl_hcg.utils.run_logger import BACKENDS, WANDB_MODES
 
 __all__ = [
     "CHER_LAMBDA_RESETS",
+    "DEVICES",
     "CherConfig",
     "EBP_ENERGIES",
     "EbpConfig",
@@ -56,9 +59,11 @@ __all__ = [
     "ReplayConfig",
     "SCHEMA_NAME",
     "TrainerConfig",
+    "check_device",
     "check_fields",
     "merge_config",
     "register_configs",
+    "resolve_device",
 ]
 
 #: ``cher.lambda_reset``: λ's learning step runs on all training (``never``) or restarts every
@@ -67,6 +72,11 @@ CHER_LAMBDA_RESETS = ("never", "epoch")
 #: ``ebp.energy``: the trajectory energy of EBP, or one equal energy for every episode (the
 #: degenerate setting that must reproduce HER batch for batch, ``tests/test_equivalence.py``)
 EBP_ENERGIES = ("trajectory", "constant")
+#: ``device``: the learner's device (networks, normaliser, replay storage, relabelling, rewards,
+#: loss, curriculum, neighbour-query results); ``auto`` is ``cuda`` when CUDA is available, else
+#: ``cpu``; ``cuda:N`` names one GPU. The envs always run on the CPU (MuJoCo).
+DEVICES = ("cpu", "auto", "cuda", "cuda:N")
+_CUDA_N = re.compile(r"cuda:(\d+)")
 #: the name of the schema in hydra's ConfigStore (the first entry of the recipe's defaults list)
 SCHEMA_NAME = "ddpg_hcg_schema"
 
@@ -245,6 +255,8 @@ class RecipeConfig:
     """The whole config of ``recipes/ddpg_hcg.py`` and :func:`~torchrl_hcg.trainers.build_trainer`."""
 
     seed: int = 0
+    # the learner's device: cpu | auto (cuda if available) | cuda | cuda:N; the envs stay on the cpu
+    # (README.md, GPU); checked by check_device
     device: str = "cpu"
     threads: int = _f(1, ge=1)  # torch intra-op threads of the learner process
     # path of a run folder (or its checkpoint/) to continue; auto: logger.run_dir if it has one
@@ -316,7 +328,60 @@ def merge_config(cfg: Any = None) -> DictConfig:
             ) from err
         raise ValueError(_describe(err)) from err
     check_fields(merged)
+    check_device(merged.device)
     return merged
+
+
+def _device_error(value: Any, why: str, hint: str = "") -> ValueError:
+    return ValueError(f"Config field device={value!r}{why}; allowed: {', '.join(DEVICES)}{hint}.")
+
+
+def check_device(value: Any) -> None:
+    """Checks a ``device`` value: ``cpu``, ``auto``, ``cuda`` or ``cuda:N``, the CUDA ones
+    only where CUDA is available and ``N`` names one of the GPUs. Nothing is initialised on
+    the GPU (``torch.cuda.is_available`` and ``device_count`` only).
+
+    Raises:
+        ValueError: naming the field, the value and what is allowed.
+
+    Examples:
+        >>> check_device("cpu"); check_device("auto")
+        >>> try:
+        ...     check_device("tpu")
+        ... except ValueError as err:
+        ...     print(err)
+        Config field device='tpu' is unknown; allowed: cpu, auto, cuda, cuda:N.
+    """
+    if not isinstance(value, str) or not (value in ("cpu", "auto", "cuda") or _CUDA_N.fullmatch(value)):
+        raise _device_error(value, " is unknown")
+    if value in ("cpu", "auto"):
+        return
+    if not torch.cuda.is_available():
+        raise _device_error(value, ": CUDA is not available (torch.cuda.is_available() is False)",
+                            " (cuda and cuda:N need a CUDA GPU; auto falls back to cpu)")
+    match = _CUDA_N.fullmatch(value)
+    count = torch.cuda.device_count()
+    if match is not None and int(match.group(1)) >= count:
+        raise _device_error(value, f": this machine has {count} CUDA device{'s' if count != 1 else ''} "
+                                   f"(cuda:0 to cuda:{count - 1})")
+
+
+def resolve_device(value: str | torch.device) -> torch.device:
+    """The :class:`torch.device` of a ``device`` value (:func:`check_device`): ``auto`` is
+    ``cuda`` when CUDA is available, else ``cpu``.
+
+    Examples:
+        >>> resolve_device("cpu")
+        device(type='cpu')
+        >>> resolve_device("auto") == torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        True
+    """
+    if isinstance(value, torch.device):
+        return value
+    check_device(value)
+    if value == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(value)
 
 
 def _allowed(meta: Mapping) -> str:

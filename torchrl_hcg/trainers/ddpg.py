@@ -1,6 +1,7 @@
 """The training loop of baselines HER: epochs × cycles × (collect episodes, then gradient steps)."""
 from __future__ import annotations
 
+import itertools
 import logging
 import random
 import time
@@ -158,6 +159,8 @@ def evaluate_episodes(env: EnvBase, policy: Callable, horizon: int, episodes: in
     ``env`` may be batched (e.g. a :class:`~torchrl.envs.SerialEnv` of ``n`` envs): the
     policy is then called once per step for all of them and ``episodes`` must be a
     multiple of ``n``. Episodes end only by truncation at ``horizon`` (the goal tasks).
+    A policy module on another device than ``env`` (a GPU actor, the cpu envs) gets each
+    step moved to its device and the action back (TorchRL's ``rollout(auto_cast_to_device=True)``).
 
     Returns the means over the episodes of ``eval/success_rate`` (success read at the last
     step, as baselines), ``eval/success_any`` (the goal reached at some step, the paper's
@@ -175,9 +178,11 @@ def evaluate_episodes(env: EnvBase, policy: Callable, horizon: int, episodes: in
     width = int(env.batch_size.numel()) if len(env.batch_size) else 1
     if episodes % width:
         raise ValueError(f"{episodes} evaluation episodes are not a multiple of the {width} evaluation envs.")
+    policy_device = _module_device(policy)
+    cast = policy_device is not None and env.device is not None and policy_device != env.device
     last, anywhere, returns = [], [], []
     for _ in range(episodes // width):
-        roll = env.rollout(horizon, policy, break_when_any_done=width == 1)
+        roll = env.rollout(horizon, policy, break_when_any_done=width == 1, auto_cast_to_device=cast)
         success = roll.get(("next", "is_success")).float()  # [..., T, 1]
         last.append(success[..., -1, :].reshape(-1))
         anywhere.append(success.amax(-2).reshape(-1))
@@ -187,6 +192,20 @@ def evaluate_episodes(env: EnvBase, policy: Callable, horizon: int, episodes: in
         "eval/success_any": torch.cat(anywhere).double().mean().item(),
         "eval/return": torch.cat(returns).double().mean().item(),
     }
+
+
+def _module_device(module: Any) -> torch.device | None:
+    """The device of a module's first parameter (or buffer); ``None`` for a module without
+    tensors or a plain callable.
+
+    Examples:
+        >>> _module_device(torch.nn.Linear(2, 2)), _module_device(lambda td: td)
+        (device(type='cpu'), None)
+    """
+    if not isinstance(module, torch.nn.Module):
+        return None
+    tensor = next(itertools.chain(module.parameters(), module.buffers()), None)
+    return None if tensor is None else tensor.device
 
 
 def _is_multi(collector: Any) -> bool:
@@ -287,6 +306,10 @@ class GoalDDPGTrainer:
             calls, but not the default's per-batch draw order (False, default).
         compile: ``torch.compile`` the loss's network calls (forward and backward) and the
             two optimiser steps (see ``benchmarks/throughput.py`` for when it wins).
+        device: the learner's device (networks, replay storage, loss); ``None`` (default) is
+            the device of the loss's parameters. Collected episodes not already there (a
+            collector storing elsewhere) are moved to it before they are stored; the
+            evaluation rollouts move each step from ``eval_env``'s device to the policy's.
     """
 
     def __init__(
@@ -313,6 +336,7 @@ class GoalDDPGTrainer:
         fused: bool = False,
         sample_block: bool = False,
         compile: bool = False,
+        device: torch.device | str | None = None,
     ) -> None:
         self.config = config or LoopConfig()
         self.config.validate()
@@ -334,6 +358,7 @@ class GoalDDPGTrainer:
         self.seed = seed
         self.eval_seed = eval_seed
         self.counters = Counters()
+        self.device = torch.device(device) if device is not None else _module_device(loss) or torch.device("cpu")
         self.target_updater = SoftUpdate(loss, eps=polyak)
         adam = {"fused": True} if fused else {}
         self.actor_optim = torch.optim.Adam(self._trainable(loss.actor_network_params), lr=actor_lr, **adam)
@@ -363,6 +388,8 @@ class GoalDDPGTrainer:
             self._iter = iter(self.collector)
         batch = next(self._iter)
         episodes = split_episodes(batch, self.horizon)
+        if episodes.device != self.device:  # a collector storing on another device than the learner's
+            episodes = episodes.to(self.device)
         # before anything uses them: a NaN must not reach the buffer, the normaliser or the index
         check_episodes(self, episodes)
         self.replay_buffer.extend(episodes)

@@ -46,6 +46,10 @@ RESUME_SAFE_FIELDS = (
     "trainer.checkpoint_every",
     "logger",
     "threads",
+    # the learner's device: checkpoints load on any device (a run saved on a GPU resumes on a
+    # machine without one with device=cpu); the numbers after the resume then differ from an
+    # uninterrupted run's by the devices' rounding
+    "device",
 )
 #: command-line keys that select the run rather than configure it
 _RUN_SELECTORS = ("resume", "overwrite")
