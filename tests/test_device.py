@@ -99,10 +99,10 @@ def _run(cfg):
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_device_cpu_is_the_run_without_the_field(kind):
-    """``device=cpu`` goes through the device handling (moves, casts, the collector's and the
-    evaluation's device arguments) and gives the run of a config without the field bit for bit:
-    every parameter, every logged number and every stored step. (The same runs were compared
-    with the code before the device handling existed: equal.)"""
+    """``device=cpu`` set explicitly gives the run of a config without the field bit for bit:
+    every parameter, every logged number and every stored step. (The default is ``cpu``, so
+    both go through the same device handling; these runs, with 1 and 2 env workers, were also
+    compared once with the code before the device handling existed: equal.)"""
     without = _cfg(kind)
     p0, h0, s0 = _run(without)
     p1, h1, s1 = _run(_cfg(kind, device="cpu"))
