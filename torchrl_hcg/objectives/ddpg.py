@@ -150,8 +150,10 @@ class GoalDDPGLoss(DDPGLoss):
 
     # ------------------------------------------------------------------ value estimator
     def _value_estimator_kwargs(self, value_type: type) -> dict:
-        """Defaults of :meth:`make_value_estimator` for a ``ClippedTD0Estimator`` (sub)class."""
-        kwargs: dict = {"gamma": self.gamma}
+        """Defaults of :meth:`make_value_estimator` for a ``ClippedTD0Estimator`` (sub)class: the
+        loss's ``gamma`` and clipping, and the networks' device for the estimator's buffers."""
+        device = next(iter(self.actor_network_params.values(True, True))).device
+        kwargs: dict = {"gamma": self.gamma, "device": device}
         if not self.clip_return:
             kwargs.update(clip_min=-math.inf, clip_max=math.inf)
         return kwargs
