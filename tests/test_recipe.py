@@ -19,10 +19,10 @@ TINY = [
 ]
 
 
-def _run(args, cwd):
+def _run(args, cwd, timeout=300):
     return subprocess.run(
         [sys.executable, str(ROOT / "recipes" / "ddpg_hcg.py"), *args],
-        cwd=cwd, capture_output=True, text=True, timeout=300,
+        cwd=cwd, capture_output=True, text=True, timeout=timeout,
         env={**__import__("os").environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"},
     )
 
@@ -100,22 +100,49 @@ def test_multirun_with_resume_auto_is_a_resumable_grid(tmp_path):
     assert "seed: 1" in (dirs[1] / "config.yaml").read_text()
 
 
+def _cpu_key() -> str:
+    """``vendor_id``-ISA of this CPU (``GenuineIntel-avx512``, ``AuthenticAMD-avx2``, ...): the
+    family whose fp32 kernels (and so whose floats) a reference run shares."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown"
+    vendor = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("vendor_id")), "unknown")
+    flags = next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), [])
+    isa = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
+    return f"{vendor}-{isa}"
+
+
+#: where the reference curves of each CPU family lie (tests/data/reproduce/README.md)
+REFERENCES = {
+    "GenuineIntel-avx512": ROOT / "docs" / "runs" / "ablation_reach",
+    "AuthenticAMD-avx2": ROOT / "tests" / "data" / "reproduce" / "AuthenticAMD-avx2",
+}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["her", "hcg"])
 def test_recipe_reproduces_a_committed_run(tmp_path, kind):
-    """The recipe's curves do not drift as the code changes: the first 3 epochs of the
-    committed FetchReach ablation run (seed 0, made by an earlier commit) come out again,
-    every logged number but timings equal (the command is the one in its DONE.json)."""
+    """The recipe's curves do not drift as the code changes: the first 3 epochs of a
+    committed FetchReach run (seed 0, made by an earlier commit on a CPU of this family)
+    come out again, every logged number but timings equal (the command is the one in the
+    committed run's DONE.json). Floats are reproducible within a CPU family only
+    (tests/data/reproduce/README.md), so the reference is this family's."""
+    key = _cpu_key()
+    if key not in REFERENCES:
+        pytest.skip(f"no reference run for CPU family {key} (tests/data/reproduce/README.md says how to add one)")
     committed = ROOT / "docs" / "runs" / "ablation_reach" / "FetchReach-v4" / kind / "seed0"
+    reference = REFERENCES[key] / "FetchReach-v4" / kind / "seed0" / "metrics.jsonl"
     done = json.loads((committed / "DONE.json").read_text())
     args = [a for a in done["command"][2:] if not a.startswith(("logger.run_dir=", "trainer.epochs="))]
     args += ["hcg.eps2=1.0"] if kind == "hcg" else []  # the default when it was made (now tied to Eq. 5)
     run_dir = tmp_path / "run"
-    out = _run([*args, "trainer.epochs=3", f"logger.run_dir={run_dir}"], cwd=tmp_path)
+    # about 90-135 s alone on 2 cores; the limit only catches a hang
+    out = _run([*args, "trainer.epochs=3", f"logger.run_dir={run_dir}"], cwd=tmp_path, timeout=1800)
     assert out.returncode == 0, out.stderr[-3000:]
-    old = [json.loads(x) for x in (committed / "metrics.jsonl").read_text().splitlines()][:3]
+    old = [json.loads(x) for x in reference.read_text().splitlines()][:3]
     new = _rows(run_dir)
-    assert len(new) == 3
+    assert len(old) == len(new) == 3
     for a, b in zip(old, new):
         keys = [k for k in a if not k.startswith("time/") and k not in ("wall_time", "hcg/index_build_s")]
-        assert {k: b.get(k) for k in keys} == {k: a[k] for k in keys}, a["epoch"]
+        assert {k: b.get(k) for k in keys} == {k: a[k] for k in keys}, (key, a["epoch"])
