@@ -140,6 +140,40 @@ class TestFit:
         expected = MultivariateNormal(mean, covariance_matrix=cov).log_prob(queries)
         torch.testing.assert_close(gmm.log_prob(queries), expected)
         assert gmm.cluster_weights.tolist() == [1.0]
+        torch.testing.assert_close(gmm.component_log_probs(queries)[:, 0], expected)
+
+    def test_component_log_probs_by_hand(self):
+        # N(x | mu, diag(s^2)): -0.5 * sum((x - mu)^2 / s^2) - sum(log s) - 0.5 * G * log(2 pi)
+        r = math.sqrt(2.0)
+        cross = torch.tensor([[r, 0.0], [-r, 0.0], [0.0, r], [0.0, -r]])  # mean 0, variances (1, 1)
+        goals = torch.cat([torch.tensor([1.0, 12.0]) + cross * torch.tensor([1.0, 2.0]),
+                           torch.tensor([22.0, 1.0]) + cross * torch.tensor([2.0, 1.0])])
+        gmm = ClusterSkewedGMM(alpha=0.0, reg_covar=0.0)
+        gmm.update(goals, torch.tensor([0] * 4 + [1] * 4), torch.tensor([0]), num_clusters=2)
+        # cluster 0: mu (1, 12), var (1, 4); cluster 1: mu (22, 1), var (4, 1) (+ the 1e-10 floor)
+        x = torch.tensor([[1.0, 12.0], [2.0, 10.0]])
+        c = -math.log(2 * math.pi)
+        expected = torch.tensor([
+            [c - math.log(2.0), c - 0.5 * (21**2 / 4 + 11**2) - math.log(2.0)],
+            [c - 0.5 * (1 + 1) - math.log(2.0), c - 0.5 * (20**2 / 4 + 9**2) - math.log(2.0)],
+        ], dtype=torch.float64)
+        for impl in ("quadratic", "cholesky32"):
+            torch.testing.assert_close(gmm.component_log_probs(x, impl=impl).double(), expected, atol=1e-5, rtol=1e-6)
+        with pytest.raises(ValueError, match="impl"):
+            gmm.component_log_probs(x, impl="other")
+        with pytest.raises(ValueError, match="G=2"):
+            gmm.component_log_probs(torch.zeros(3, 3))
+
+    def test_component_log_probs_follow_a_reload(self):
+        goals, clusters = _imbalanced()
+        gmm, other = ClusterSkewedGMM(alpha=-0.5), ClusterSkewedGMM(alpha=-0.5)
+        gmm.update(goals, clusters, clusters[:300], num_clusters=3)
+        other.update(goals + 1.0, clusters, clusters[:300], num_clusters=3)
+        q = torch.randn(20, 2)
+        before = other.component_log_probs(q)  # factors cached for other's first fit
+        other.load_state_dict(gmm.state_dict())
+        assert not torch.equal(other.component_log_probs(q), before)
+        assert torch.equal(other.component_log_probs(q), gmm.component_log_probs(q))
 
 
 class TestSamplingAndState:

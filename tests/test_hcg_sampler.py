@@ -140,15 +140,88 @@ def test_seeded_and_checkpointed_sampler_is_deterministic(tmp_path):
     assert s3.diagnostics() == s1.diagnostics()
 
 
-def test_fast_component_densities_match_torch_distributions():
+@pytest.mark.parametrize("impl", ["quadratic", "cholesky32"])
+def test_fast_component_densities_match_torch_distributions(impl):
     rb, sampler, index = _stock_buffer(alpha=-0.5)
+    sampler.density_impl = impl
     rb.sample(1024)
     _fit(sampler, index)
     x = torch.randn(50, 2) * 0.5 + 0.5
     sampler.weighting = "density"
     torch.testing.assert_close(sampler.log_weights(x), sampler.curriculum.log_prob(x), atol=1e-4, rtol=1e-4)
     comp = sampler.curriculum.distribution.component_distribution.log_prob(x.unsqueeze(-2))
-    torch.testing.assert_close(sampler._component_log_probs(x), comp, atol=1e-4, rtol=1e-4)
+    lp = sampler.curriculum.component_log_probs(x, impl=impl)
+    torch.testing.assert_close(lp.float(), comp, atol=1e-4, rtol=1e-4)
+
+
+def _log_weights_before_17dec(sampler, x):
+    """The SIR log weights as HCGSampler computed them before 17 Dec 2026 (verbatim)."""
+    c = sampler.curriculum
+    cov = c.covariance_matrix.double()
+    chol = torch.linalg.cholesky(cov)
+    inv_chol = torch.linalg.inv(chol).float()
+    log_norm = (-torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+                - 0.5 * cov.shape[-1] * math.log(2 * math.pi)).float()
+    diff = x.float().unsqueeze(-2) - c.loc.float()
+    z = torch.einsum("kij,nkj->nki", inv_chol, diff)
+    lp = log_norm - 0.5 * z.square().sum(-1)
+    log_target = torch.logsumexp(lp + c.cluster_weights.clamp_min(1e-30).log(), -1)
+    if sampler.weighting == "density":
+        return log_target
+    return log_target - torch.logsumexp(lp + c.p_he.clamp_min(1e-30).log(), -1)
+
+
+@pytest.mark.parametrize("weighting", ["ratio", "density"])
+def test_log_weights_equal_the_previous_implementation(weighting):
+    rb, sampler, index = _stock_buffer(alpha=-0.5)
+    sampler.weighting = weighting
+    rb.sample(1024)
+    _fit(sampler, index)
+    g = torch.Generator().manual_seed(3)
+    x = torch.cat([torch.randn(2000, 2, generator=g) * 0.5 + 0.5, torch.randn(50, 2, generator=g) * 30])
+    before = _log_weights_before_17dec(sampler, x)
+    sampler.density_impl = "cholesky32"
+    assert torch.equal(sampler.log_weights(x), before)  # bit for bit
+    sampler.density_impl = "quadratic"
+    fast = sampler.log_weights(x)
+    assert fast.dtype == torch.float32 and torch.isfinite(fast).all()
+    # both against float64 torch.distributions (weights floored at 1e-30 as the sampler does)
+    c = sampler.curriculum
+    lp64 = torch.distributions.MultivariateNormal(c.loc.double(), c.covariance_matrix.double()).log_prob(
+        x.double().unsqueeze(-2))
+    ref = torch.logsumexp(lp64 + c.cluster_weights.double().clamp_min(1e-30).log(), -1)
+    if weighting == "ratio":
+        ref = ref - torch.logsumexp(lp64 + c.p_he.double().clamp_min(1e-30).log(), -1)
+    torch.testing.assert_close(fast.double(), ref, atol=1e-5, rtol=1e-6)
+    torch.testing.assert_close(before[:2000].double(), ref[:2000], atol=1e-3, rtol=1e-5)
+    if weighting == "ratio":
+        # the float32 computation rounds each log-density at about 1e-7 relative, which is O(1)
+        # in the ratio of two densities 1e6 nats deep (the far candidates, x * 30)
+        err_before = (before[2000:].double() - ref[2000:]).abs().max()
+        assert err_before > 100 * (fast[2000:].double() - ref[2000:]).abs().max()
+
+
+def test_log_weights_on_random_mixtures_match_mixture_same_family():
+    """Random fitted curricula in 1-4 goal dimensions: 'density' weights are MixtureSameFamily's
+    log_prob (float64) where every weight is >= 1e-30."""
+    for seed in range(6):
+        g = torch.Generator().manual_seed(seed)
+        gdim, k = 1 + seed % 4, 3 + seed
+        goals = torch.randn(400, gdim, generator=g) * torch.rand(gdim, generator=g) + torch.randn(gdim, generator=g)
+        clusters = torch.randint(0, k, (400,), generator=g)
+        gmm = ClusterSkewedGMM(alpha=-0.5, dtype=torch.float64)
+        gmm.update(goals, clusters, clusters[:100], num_clusters=k)
+        sampler = HCGSampler(_stock_buffer()[2], curriculum=gmm, weighting="density")
+        x = torch.randn(300, gdim, generator=g) * 2
+        torch.testing.assert_close(sampler.log_weights(x).double(), gmm.log_prob(x), atol=1e-5, rtol=1e-6)
+        lp = gmm.component_log_probs(x)
+        torch.testing.assert_close(lp, gmm.distribution.component_distribution.log_prob(x.unsqueeze(-2)),
+                                   atol=1e-9, rtol=1e-10)
+
+
+def test_density_impl_is_checked():
+    with pytest.raises(ValueError, match="density_impl"):
+        HCGSampler(_stock_buffer()[2], density_impl="fast")
 
 
 # ---------------------------------------------------------------------- candidate_pool="pool" (issue 22)

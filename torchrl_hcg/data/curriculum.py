@@ -37,7 +37,12 @@ import torch
 from torch import Tensor
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
 
-__all__ = ["ClusterSkewedGMM"]
+__all__ = ["COMPONENT_LOG_PROB_IMPLS", "ClusterSkewedGMM"]
+
+#: how :meth:`ClusterSkewedGMM.component_log_probs` computes ``log N_k(x)``: ``"quadratic"`` (one
+#: float64 matrix product of the quadratic-form features of ``x``) or ``"cholesky32"`` (float32
+#: triangular solves, the computation of the HCG sampler before 17 Dec 2026, bit for bit)
+COMPONENT_LOG_PROB_IMPLS = ("quadratic", "cholesky32")
 
 logger = logging.getLogger(__name__)
 
@@ -123,6 +128,8 @@ class ClusterSkewedGMM:
         self._counts: Tensor | None = None
         self._scale_tril: Tensor | None = None
         self._dist: MixtureSameFamily | None = None
+        self._quad: dict[str, Tensor] | None = None  # component_log_probs' precomputed factors
+        self._chol32: dict[str, Tensor] | None = None
         self.num_updates = 0
 
     # ------------------------------------------------------------------ state
@@ -293,6 +300,48 @@ class ClusterSkewedGMM:
             Categorical(probs=self._weights),
             MultivariateNormal(self._loc, scale_tril=self._scale_tril),
         )
+        self._quad = self._chol32 = None  # component_log_probs' factors, made at its first call
+
+    def _quadratic_factors(self) -> dict[str, Tensor]:
+        """Float64 ``W [G(G+1)/2 + G, K]``, ``c [K]`` and ``centre [G]`` such that
+        ``log N_k(x) = c_k + phi(x - centre) @ W[:, k]``, ``phi(u) = (u_i u_j for i <= j, u)``:
+        ``-(u - m_k)^T P_k (u - m_k) / 2`` expanded, ``P_k = Sigma_k^-1``, ``m_k = mu_k - centre``."""
+        if self._quad is None:
+            f64 = torch.float64
+            cov = self._cov.to(f64)
+            gdim = cov.shape[-1]
+            chol = torch.linalg.cholesky(cov)
+            prec = torch.cholesky_inverse(chol)  # [K, G, G]
+            centre = self._loc.to(f64).mean(0)  # shifts the expansion near the data: less cancellation
+            m = self._loc.to(f64) - centre
+            iu = torch.triu_indices(gdim, gdim, device=cov.device)
+            off = 2.0 - torch.eye(gdim, dtype=f64, device=cov.device)  # u_i u_j, i < j, appears twice
+            quad = -0.5 * (prec * off)[:, iu[0], iu[1]]  # [K, G(G+1)/2]
+            pm = (prec @ m.unsqueeze(-1)).squeeze(-1)  # [K, G]
+            log_norm = -torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1) - 0.5 * gdim * math.log(2 * math.pi)
+            self._quad = {
+                "weight": torch.cat([quad, pm], 1).t().contiguous(),
+                "const": log_norm - 0.5 * (m * pm).sum(-1),
+                "centre": centre,
+                "rows": iu[0],
+                "cols": iu[1],
+            }
+        return self._quad
+
+    def _cholesky32_factors(self) -> dict[str, Tensor]:
+        """The float32 factors of the sampler's component densities before 17 Dec 2026."""
+        if self._chol32 is None:
+            cov = self._cov.double()
+            chol = torch.linalg.cholesky(cov)
+            self._chol32 = {
+                "inv_chol": torch.linalg.inv(chol).float(),  # [K, G, G], L^-1
+                "log_norm": (
+                    -torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+                    - 0.5 * cov.shape[-1] * math.log(2 * math.pi)
+                ).float(),
+                "loc": self._loc.float(),
+            }
+        return self._chol32
 
     # ------------------------------------------------------------------ density / sampling
     def log_prob(self, rel_goals: Tensor) -> Tensor:
@@ -306,6 +355,47 @@ class ClusterSkewedGMM:
         if rel_goals.dim() != 2 or rel_goals.shape[-1] != gdim:
             raise ValueError(f"rel_goals must be [B, G={gdim}], got {tuple(rel_goals.shape)}.")
         return self._dist.log_prob(rel_goals.to(dtype=self.dtype, device=self.device))
+
+    def component_log_probs(self, rel_goals: Tensor, *, impl: str = "quadratic") -> Tensor:
+        """``log N(g~ | mu_k, Sigma_k)`` of every component at ``rel_goals`` ``[B, G]`` -> ``[B, K]``.
+
+        ``impl="quadratic"`` (default) expands each Mahalanobis term into a quadratic form
+        and evaluates all ``K`` of them with one float64 matrix product of the features
+        ``(u_i u_j, u_i)`` of ``u = g~ - centre`` (float64 result; within about 1e-12 relative of
+        the exact value for well-conditioned covariances). ``impl="cholesky32"`` is the
+        float32 computation the HCG sampler used before 17 Dec 2026 (``L_k^-1 (g~ - mu_k)``
+        for every pair, float32 result; bit for bit its values), about 5 times slower and
+        with float32 rounding (about 1e-5 relative). The factors are computed once per
+        fitted state.
+
+        Example:
+            >>> import torch
+            >>> gmm = ClusterSkewedGMM(alpha=0.0)
+            >>> gmm.update(torch.tensor([[0.0], [2.0], [10.0], [12.0]]), torch.tensor([0, 0, 1, 1]),
+            ...            torch.tensor([0]), num_clusters=2)
+            >>> x = torch.tensor([[1.0], [11.0]])
+            >>> lp = gmm.component_log_probs(x)  # N(1 | 1, 1.0001) and N(1 | 11, 1.0001), ...
+            >>> lp.shape, lp.dtype
+            (torch.Size([2, 2]), torch.float64)
+            >>> ref = gmm.distribution.component_distribution.log_prob(x.unsqueeze(-2))
+            >>> bool(torch.allclose(lp.float(), ref, atol=1e-5))
+            True
+        """
+        self._require_fitted("component_log_probs")
+        gdim = self._loc.shape[-1]
+        if rel_goals.dim() != 2 or rel_goals.shape[-1] != gdim:
+            raise ValueError(f"rel_goals must be [B, G={gdim}], got {tuple(rel_goals.shape)}.")
+        if impl == "quadratic":
+            q = self._quadratic_factors()
+            u = rel_goals.to(device=self.device, dtype=torch.float64) - q["centre"]
+            features = torch.cat([u[:, q["rows"]] * u[:, q["cols"]], u], 1)
+            return torch.addmm(q["const"], features, q["weight"])
+        if impl == "cholesky32":
+            c = self._cholesky32_factors()
+            diff = rel_goals.float().unsqueeze(-2) - c["loc"]  # [B, K, G]
+            z = torch.einsum("kij,nkj->nki", c["inv_chol"], diff)
+            return c["log_norm"] - 0.5 * z.square().sum(-1)
+        raise ValueError(f"impl must be one of {COMPONENT_LOG_PROB_IMPLS}, got {impl!r}.")
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """Draw ``n`` relative goals ``[n, G]`` from ``p_{i+1}``.
@@ -396,6 +486,7 @@ class ClusterSkewedGMM:
         if not present:
             self._p_ve = self._p_he = self._weights = self._loc = self._cov = None
             self._counts = self._scale_tril = self._dist = None
+            self._quad = self._chol32 = None
             return
         k = state_dict["cluster_weights"].shape[0]
         loc = state_dict["loc"]

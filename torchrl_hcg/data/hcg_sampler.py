@@ -10,7 +10,7 @@ import torch
 from tensordict import NestedKey, TensorDict
 from torchrl.data.replay_buffers.storages import Storage, TensorStorage
 
-from torchrl_hcg.data.curriculum import ClusterSkewedGMM
+from torchrl_hcg.data.curriculum import COMPONENT_LOG_PROB_IMPLS, ClusterSkewedGMM
 from torchrl_hcg.data.her import HERSampler, _episode_shape, read_storage
 from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
 
@@ -67,6 +67,11 @@ class HCGSampler(HERSampler):
         use_curriculum: False turns the curriculum off (ablation): plain HER future goals.
         weighting: SIR weights, ``"ratio"`` (toward ``p_i``, default) or ``"density"``
             (``∝ p_i``), see :meth:`log_weights`.
+        density_impl: how :meth:`log_weights` computes the Gaussians' densities:
+            ``"quadratic"`` (default; float64, about 5 times faster) or ``"cholesky32"`` (the
+            float32 computation before 17 Dec 2026: its SIR draws bit for bit; the two differ
+            by float32 rounding, so a seeded run draws a different goal in about one row in
+            10^5, see ``docs/lab-notes.md``).
         achieved_goal_key: the stored post-step achieved goal ``ag_{t+1}`` (the candidates).
         observation_key, state_goal_key, desired_goal_key: the stored ``s_t``, ``g_s``
             (achieved goal of ``s_t``) and ``g``; ``None`` (default) takes the index's keys.
@@ -110,6 +115,7 @@ class HCGSampler(HERSampler):
         curriculum: ClusterSkewedGMM | None = None,
         use_curriculum: bool = True,
         weighting: str = "ratio",
+        density_impl: str = "quadratic",
         candidate_pool: str = "future",
         pool_candidates: int = 8,
         achieved_goal_key: NestedKey = ("next", "achieved_goal"),
@@ -136,6 +142,9 @@ class HCGSampler(HERSampler):
         if weighting not in ("ratio", "density"):
             raise ValueError(f"weighting must be 'ratio' or 'density', got {weighting!r}.")
         self.weighting = weighting
+        if density_impl not in COMPONENT_LOG_PROB_IMPLS:
+            raise ValueError(f"density_impl must be one of {COMPONENT_LOG_PROB_IMPLS}, got {density_impl!r}.")
+        self.density_impl = density_impl
         if candidate_pool not in CANDIDATE_POOLS:
             raise ValueError(f"candidate_pool must be one of {CANDIDATE_POOLS}, got {candidate_pool!r}.")
         if not isinstance(pool_candidates, int) or isinstance(pool_candidates, bool) or pool_candidates < 0:
@@ -263,38 +272,34 @@ class HCGSampler(HERSampler):
             return {}
         return {name: float(c) / n for name, c in zip(POOL_SOURCES, self._source_counts.tolist())}
 
-    def _component_log_probs(self, x: torch.Tensor) -> torch.Tensor:
-        """``log N_k(x)`` for every component, ``[N, K]``: Mahalanobis terms from cached
-        Cholesky factors (one triangular solve per update of the curriculum, not per call)."""
-        c = self.curriculum
-        if getattr(self, "_chol_version", None) != c.num_updates:
-            cov = c.covariance_matrix.double()
-            chol = torch.linalg.cholesky(cov)
-            self._inv_chol = torch.linalg.inv(chol).float()  # [K, G, G], L^-1
-            self._log_norm = (
-                -torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
-                - 0.5 * cov.shape[-1] * math.log(2 * math.pi)
-            ).float()
-            self._loc = c.loc.float()
-            self._chol_version = c.num_updates
-        diff = x.unsqueeze(-2) - self._loc  # [N, K, G]
-        z = torch.einsum("kij,nkj->nki", self._inv_chol, diff)
-        return self._log_norm - 0.5 * z.square().sum(-1)
-
     def log_weights(self, goal_features: torch.Tensor) -> torch.Tensor:
-        """Log SIR weights of candidate goal features.
+        """Log SIR weights ``[N]`` (float32) of candidate goal features ``[N, G]``.
 
         ``"ratio"`` (default): ``log p_{i+1}(g̃) - log q(g̃)`` with ``q = Σ_k p_he(k) N_k``,
         the same Gaussians weighted by the clusters of the hindsight experiences drawn so
         far (the proposal): resampling then moves the drawn goals toward ``p_{i+1}``.
         ``"density"``: ``log p_{i+1}(g̃)``, which also sharpens toward the GMM's modes.
+        Mixture weights are floored at ``1e-30`` (an empty cluster keeps a negligible share).
+
+        With ``density_impl="quadratic"`` the component densities come from one float64
+        matrix product (:meth:`ClusterSkewedGMM.component_log_probs`) and both mixtures from
+        one ``exp`` of them shifted by their row maximum and a ``[K, 2]`` product (terms more
+        than about 700 nats below a row's best component are dropped; with weights >= 1e-30
+        that changes no float32 weight); ``"cholesky32"`` is the float32 computation before
+        17 Dec 2026 (two ``logsumexp``), whose draws it reproduces bit for bit.
         """
-        lp = self._component_log_probs(goal_features.float())  # [N, K]
-        log_target = torch.logsumexp(lp + self.curriculum.cluster_weights.clamp_min(1e-30).log(), -1)
-        if self.weighting == "density":
-            return log_target
-        log_prop = torch.logsumexp(lp + self.curriculum.p_he.clamp_min(1e-30).log(), -1)
-        return log_target - log_prop
+        c = self.curriculum
+        lp = c.component_log_probs(goal_features, impl=self.density_impl)  # [N, K]
+        weights = [c.cluster_weights] if self.weighting == "density" else [c.cluster_weights, c.p_he]
+        if self.density_impl == "cholesky32":
+            logs = [torch.logsumexp(lp + w.clamp_min(1e-30).log(), -1) for w in weights]
+        else:
+            w = torch.stack(weights, 1).to(lp.dtype).clamp_min(1e-30)  # [K, 1 or 2]
+            top = lp.amax(-1, keepdim=True)
+            mixed = ((lp - top).exp_() @ w).log_() + top  # [N, 1 or 2]: log sum_k w_k N_k
+            logs = [mixed[:, 0], mixed[:, 1]] if mixed.shape[1] == 2 else [mixed[:, 0]]
+        out = logs[0] if self.weighting == "density" else logs[0] - logs[1]
+        return out.float()
 
     def _count_hindsight(self, storage, ep, t, goals) -> None:
         """Accumulates the cluster histogram of the experiences drawn (p_he): the relabelled
