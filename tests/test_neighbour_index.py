@@ -224,3 +224,132 @@ class TestLarge:
         # whatever the IVF returns is valid: within radius and sorted
         d = approx["distance"]
         assert (d[approx["mask"]] < 4.5).all() and (d[:, 1:] >= d[:, :-1]).all()
+
+
+# ---------------------------------------------------------------------- the search paths (issue 21 item 5)
+def _query_before_17dec(index, states, rel_goals, exclude=None):
+    """``(index, distance)`` of NeighbourIndex.query as it was before 17 Dec 2026 (verbatim):
+    the candidate_factor * n embedded nearest candidates, all reranked by Eq. 3, top n."""
+    k_n = index.num_neighbours
+    n_cand = min(index.num_points, index.candidate_factor * k_n)
+    emb = index._embed(states, rel_goals).numpy()
+    _, cand = index._search_index.search(emb, n_cand)
+    cand = torch.from_numpy(cand.astype("int64"))
+    safe = cand.clamp_min(0)
+    dist = augmented_distance(states, rel_goals, index.states[safe], index.rel_goals[safe], index.state_weight)
+    invalid = (cand < 0) | ~(dist < index.radius)
+    if exclude is not None:
+        invalid |= cand == exclude.view(-1, 1)
+    dist = dist.masked_fill(invalid, math.inf)
+    n_keep = min(k_n, n_cand)
+    dist, pos = dist.topk(n_keep, dim=1, largest=False, sorted=True)
+    idx = cand.gather(1, pos).masked_fill(torch.isinf(dist), -1)
+    if n_keep < k_n:
+        idx = torch.cat([idx, idx.new_full((idx.shape[0], k_n - n_keep), -1)], dim=1)
+        dist = torch.cat([dist, dist.new_full((dist.shape[0], k_n - n_keep), math.inf)], dim=1)
+    return idx, dist
+
+
+def _dense_ivf(radius=2.0, nprobe=2, search="knn", seed=21):
+    """An IVF index over 20k clustered points whose queries range from no point within eps1
+    to hundreds (more than the 32 candidates: the 'saturated' rows)."""
+    s, g = _clustered(20_000, num_blobs=40, spread=0.6, seed=seed)
+    index = NeighbourIndex(num_neighbours=8, radius=radius, flat_max_size=1000, ivf_nprobe=nprobe, search=search)
+    index.build(s, g)
+    gen = torch.Generator().manual_seed(seed + 1)
+    qi = torch.randint(0, 20_000, (600,), generator=gen)
+    scale = torch.rand(600, 1, generator=gen) * 1.5  # from on the data to off it
+    qs = s[qi] + scale * torch.randn(600, DS, generator=gen)
+    qg = g[qi] + scale * torch.randn(600, DG, generator=gen)
+    return index, s, g, qs, qg, qi
+
+
+class TestSearchPaths:
+    @pytest.mark.parametrize("nprobe", [1, 2, 8])
+    @pytest.mark.parametrize("use_exclude", [False, True])
+    def test_ivf_knn_equals_the_previous_implementation_on_both_paths(self, nprobe, use_exclude):
+        index, s, g, qs, qg, qi = _dense_ivf(nprobe=nprobe)
+        assert index.index_type == "ivf"
+        exclude = torch.where(torch.arange(600) % 3 == 0, qi, torch.full_like(qi, -1)) if use_exclude else None
+        ref_idx, ref_dist = _query_before_17dec(index, qs, qg, exclude)
+        # the range-first path, then the top-k path (chosen by the saturated share of the last query)
+        index._saturated_share = 0.0
+        first = index.query(qs, qg, exclude=exclude, gather=False)
+        share = index._saturated_share
+        assert 0.02 < share < 0.9  # both kinds of rows are present: neither path is vacuous
+        index._saturated_share = 1.0
+        second = index.query(qs, qg, exclude=exclude, gather=False)
+        for td in (first, second):
+            assert torch.equal(td["index"], ref_idx)
+            assert torch.equal(td["distance"], ref_dist)
+        assert 0 < int(first["mask"].sum()) < first["mask"].numel()
+
+    @pytest.mark.parametrize("radius", [0.5, 2.0, math.inf])
+    def test_flat_knn_equals_the_previous_implementation(self, radius):
+        s, g = _clustered(3000, seed=4)
+        index = NeighbourIndex(num_neighbours=8, radius=radius)
+        index.build(s, g)
+        assert index.index_type == "flat"
+        gen = torch.Generator().manual_seed(6)
+        qs = s[:300] + torch.rand(300, 1, generator=gen) * torch.randn(300, DS, generator=gen)
+        qg = g[:300] + torch.rand(300, 1, generator=gen) * torch.randn(300, DG, generator=gen)
+        exclude = torch.arange(300)
+        for ex in (None, exclude):
+            td = index.query(qs, qg, exclude=ex, gather=False)
+            ref_idx, ref_dist = _query_before_17dec(index, qs, qg, ex)
+            assert torch.equal(td["index"], ref_idx) and torch.equal(td["distance"], ref_dist)
+
+    def test_too_few_points_for_the_candidates(self):
+        s, g = _clustered(5)
+        index = NeighbourIndex(num_neighbours=8, candidate_factor=4, radius=3.0)
+        index.build(s, g)
+        td = index.query(s + 0.1, g)
+        ref_idx, ref_dist = _query_before_17dec(index, s + 0.1, g)
+        assert torch.equal(td["index"], ref_idx) and torch.equal(td["distance"], ref_dist)
+
+    def test_flat_range_is_exact_search(self):
+        s, g = _clustered(3000, seed=8)
+        index = NeighbourIndex(num_neighbours=8, radius=2.5, search="range")
+        index.build(s, g)
+        gen = torch.Generator().manual_seed(9)
+        qs = s[:200] + 0.3 * torch.randn(200, DS, generator=gen)
+        qg = g[:200] + 0.3 * torch.randn(200, DG, generator=gen)
+        for ex in (None, torch.arange(200)):
+            td = index.query(qs, qg, exclude=ex)
+            exact = index.exact_query(qs, qg, exclude=ex)
+            assert td["mask"].sum() > 200 * 6  # many queries have more than n neighbours
+            assert torch.equal(td["mask"], exact["mask"])
+            torch.testing.assert_close(td["distance"], exact["distance"])
+            assert torch.equal(td["index"], exact["index"])  # no ties in continuous data
+            _check_invalid_slots_zero(td)
+
+    def test_ivf_range_finds_at_least_what_knn_finds(self):
+        index, s, g, qs, qg, _ = _dense_ivf()
+        knn = index.query(qs, qg, gather=False)
+        index.search = "range"
+        rng = index.query(qs, qg, gather=False)
+        exact = index.exact_query(qs, qg)
+        # range's candidates include knn's: at every rank its distance is no larger
+        assert (rng["distance"] <= knn["distance"]).all()
+        assert (rng["mask"].sum(-1) >= knn["mask"].sum(-1)).all()
+        assert (rng["distance"][rng["mask"]] < index.radius).all()
+
+        def recall(td):
+            def found(t, i):
+                return set(t["index"][i][t["mask"][i]].tolist())
+
+            return sum(len(found(td, i) & found(exact, i)) for i in range(qs.shape[0])) / int(exact["mask"].sum())
+
+        assert recall(rng) >= recall(knn) and recall(rng) > 0.9
+
+    def test_search_modes_are_checked(self):
+        with pytest.raises(ValueError, match="search"):
+            NeighbourIndex(search="hnsw")
+        with pytest.raises(ValueError, match="finite radius"):
+            NeighbourIndex(search="range", radius=math.inf)
+        index = NeighbourIndex()
+        with pytest.raises(ValueError, match="search"):
+            index.search = "exact"
+        index.build(*_clustered(50))
+        with pytest.raises(ValueError, match="exclude"):
+            index.query(torch.zeros(3, DS), torch.zeros(3, DG), exclude=torch.zeros(2, dtype=torch.long))

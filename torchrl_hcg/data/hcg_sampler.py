@@ -69,9 +69,10 @@ class HCGSampler(HERSampler):
             (``∝ p_i``), see :meth:`log_weights`.
         density_impl: how :meth:`log_weights` computes the Gaussians' densities:
             ``"quadratic"`` (default; float64, about 5 times faster) or ``"cholesky32"`` (the
-            float32 computation before 17 Dec 2026: its SIR draws bit for bit; the two differ
-            by float32 rounding, so a seeded run draws a different goal in about one row in
-            10^5, see ``docs/lab-notes.md``).
+            float32 computation before 17 Dec 2026: its SIR draws bit for bit). The weights
+            differ by float32 rounding, so a draw differs only where a uniform falls within it
+            of a cumulative weight: none of 1.6M SIR draws did on ``benchmarks/hcg_overhead.py``'s
+            data (``docs/lab-notes.md``), but a seeded run is not guaranteed to repeat an older one.
         achieved_goal_key: the stored post-step achieved goal ``ag_{t+1}`` (the candidates).
         observation_key, state_goal_key, desired_goal_key: the stored ``s_t``, ``g_s``
             (achieved goal of ``s_t``) and ``g``; ``None`` (default) takes the index's keys.

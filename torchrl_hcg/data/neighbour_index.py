@@ -14,6 +14,18 @@ for ``candidate_factor * n`` embedded nearest candidates, reranks them by the
 exact Eq. 3 distance (:func:`~torchrl_hcg.functional.augmented_distance`),
 drops those with ``d >= eps1`` and keeps the ``n`` closest.
 
+How the candidates are found (``search``): ``"knn"`` (default) is the rule above, the
+``candidate_factor * n`` embedded nearest candidates. Every Eq. 3 neighbour lies within
+``eps1`` in the embedding, so a candidate farther than that there is dropped before the
+rerank, and on an IVF index the search first asks FAISS for the points within (slightly
+more than) ``eps1`` of the query in the probed lists (a range search, cheaper than a
+top-``k`` heap): a query with at most ``candidate_factor * n`` of them has all its possible
+neighbours among them, and they are exactly its top-``k`` candidates that can pass the
+rerank; a query with more is searched again for its top ``candidate_factor * n`` in the
+same lists. The neighbours are the same either way. ``"range"`` drops the cap: every point
+of the probed lists within ``eps1`` is reranked (a flat index then returns exactly
+:meth:`NeighbourIndex.exact_query`'s neighbours).
+
 The caller passes already-normalised states and relative goals (for instance the
 running mean/std normaliser outputs of DDPG+HER).
 
@@ -48,11 +60,23 @@ from torch import Tensor
 
 from torchrl_hcg.functional import augmented_distance
 
-__all__ = ["NeighbourIndex"]
+__all__ = ["SEARCH_MODES", "NeighbourIndex"]
 
 logger = logging.getLogger(__name__)
 
 _RESERVED_KEYS = ("index", "distance", "mask", "state", "rel_goal")
+
+#: ``search``: ``"knn"`` (the ``candidate_factor * n`` embedded nearest candidates, reranked)
+#: or ``"range"`` (every point of the probed lists within ``eps1`` in the embedding, reranked)
+SEARCH_MODES = ("knn", "range")
+# the squared embedded radius FAISS is asked for, eps1^2 * (1 + _SLACK_REL) + _SLACK_NORM * (largest
+# squared norms of the stored and query embeddings): far above float32 rounding of FAISS's distances
+# (which may be computed as |x|^2 + |y|^2 - 2 x.y), so no Eq. 3 neighbour is ever cut by it
+_SLACK_REL = 2e-3
+_SLACK_NORM = 1e-5
+# with search="knn" on IVF, the range search runs first while at most this share of the last
+# queries had more than candidate_factor * n points within eps1 (they are searched twice)
+_SATURATED_SWITCH = 0.5
 
 
 def _as_numpy_f32(x: Tensor) -> np.ndarray:
@@ -93,6 +117,11 @@ class NeighbourIndex:
         ivf_nprobe: number of IVF lists visited per query. Default ``2``, the cheapest
             setting that kept recall@8 above 0.9 in ``benchmarks/hcg_overhead.py``
             (12 ms per batch of 256 at M = 100k there, of which FAISS is about half).
+        search: ``"knn"`` (default) or ``"range"``, see the module docstring. ``"knn"``
+            returns the neighbours of the ``candidate_factor * n`` rule, whatever path the
+            search takes; ``"range"`` may find more (recall against :meth:`exact_query` at
+            least ``"knn"``'s) and needs a finite ``radius``; its result's size grows with
+            the number of points within ``eps1`` of a query.
         kmeans_niter: K-means iterations. Default ``20``.
         max_train_points: K-means and IVF training use a random subsample of at most
             this many points. Default ``100_000``.
@@ -127,6 +156,7 @@ class NeighbourIndex:
         flat_max_size: int = 4096,
         ivf_nlist: int | None = None,
         ivf_nprobe: int = 2,
+        search: str = "knn",
         kmeans_niter: int = 20,
         max_train_points: int = 100_000,
         seed: int = 0,
@@ -158,6 +188,7 @@ class NeighbourIndex:
         self.flat_max_size = flat_max_size
         self.ivf_nlist = ivf_nlist
         self.ivf_nprobe = ivf_nprobe
+        self.search = search
         self.kmeans_niter = kmeans_niter
         self.max_train_points = max_train_points
         self.seed = seed
@@ -172,8 +203,23 @@ class NeighbourIndex:
         self._centroid_index: faiss.Index | None = None
         self._quantizer: faiss.Index | None = None
         self._index_type: str | None = None
+        self._max_sqnorm = 0.0  # largest squared norm of a stored embedding
+        self._saturated_share = 0.0  # share of the last knn query's rows with > n_cand points within eps1
 
     # ------------------------------------------------------------------ properties
+    @property
+    def search(self) -> str:
+        """``"knn"`` or ``"range"`` (see the class arguments)."""
+        return self._search
+
+    @search.setter
+    def search(self, mode: str) -> None:
+        if mode not in SEARCH_MODES:
+            raise ValueError(f"search must be one of {SEARCH_MODES}, got {mode!r}.")
+        if mode == "range" and not math.isfinite(self.radius):
+            raise ValueError("search='range' needs a finite radius (eps1); use search='knn' with radius=inf.")
+        self._search = mode
+
     @property
     def num_points(self) -> int:
         """Number of points given to the last :meth:`build` (0 before any build)."""
@@ -286,6 +332,7 @@ class NeighbourIndex:
         emb = self._embed(self.states, self.rel_goals)
         emb_np = _as_numpy_f32(emb)
         dim = emb_np.shape[1]
+        self._max_sqnorm = float(np.square(emb_np, dtype=np.float64).sum(1).max())
         gen = torch.Generator().manual_seed(self.seed)
 
         # --- K-means (Section 3.2): centroids and the cluster of each point.
@@ -396,12 +443,11 @@ class NeighbourIndex:
             idx = torch.full((b, k_n), -1, dtype=torch.long)
             dist = torch.full((b, k_n), math.inf)
         else:
-            m = self.num_points
-            n_cand = min(m, self.candidate_factor * k_n)
-            _, cand = self._search_index.search(_as_numpy_f32(self._embed(q_states, q_goals)), n_cand)
-            cand = torch.from_numpy(cand.astype(np.int64))
-            dist = self._rerank_distances(q_states, q_goals, cand, exclude)
-            idx, dist = self._select(cand, dist)
+            if exclude is not None:
+                if exclude.shape != (b,):
+                    raise ValueError(f"exclude must be a LongTensor[B]=[{b}], got {tuple(exclude.shape)}.")
+                exclude = exclude.to("cpu", torch.long)
+            idx, dist = self._search_neighbours(q_states, q_goals, exclude)
         if gather:
             td = self._make_output(idx, dist, q_states.shape[-1], q_goals.shape[-1], device)
         else:
@@ -456,20 +502,95 @@ class NeighbourIndex:
             best_idx = best_idx.masked_fill(torch.isinf(best_dist), -1)
         return self._make_output(best_idx, best_dist, q_states.shape[-1], q_goals.shape[-1], device)
 
-    def _rerank_distances(
-        self, q_states: Tensor, q_goals: Tensor, cand: Tensor, exclude: Tensor | None
-    ) -> Tensor:
-        valid = cand >= 0
-        safe = cand.clamp_min(0)
-        dist = augmented_distance(
-            q_states, q_goals, self.states[safe], self.rel_goals[safe], self.state_weight
-        )
-        invalid = ~valid | ~(dist < self.radius)
+    def _range_threshold(self, emb: np.ndarray) -> float:
+        """The squared embedded radius of the searches: ``eps1^2`` plus a slack above FAISS's
+        float32 rounding (``inf`` for an infinite radius)."""
+        if not math.isfinite(self.radius):
+            return math.inf
+        q_sqnorm = float(np.square(emb, dtype=np.float64).sum(1).max())
+        return self.radius**2 * (1.0 + _SLACK_REL) + _SLACK_NORM * (self._max_sqnorm + q_sqnorm)
+
+    def _search_neighbours(self, q_states: Tensor, q_goals: Tensor, exclude: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``(idx, dist)`` ``[B, n]`` of a non-empty index (see the module docstring)."""
+        b = q_states.shape[0]
+        n_cand = min(self.num_points, self.candidate_factor * self.num_neighbours)
+        emb = _as_numpy_f32(self._embed(q_states, q_goals))
+        thresh = self._range_threshold(emb)
+        index = self._search_index
+        if self.search == "range":
+            if thresh == math.inf:
+                raise ValueError("search='range' needs a finite radius (eps1).")
+            lims, _, ids = index.range_search(emb, thresh)
+            return self._select_ragged(q_states, q_goals, lims.astype(np.int64), torch.from_numpy(ids), exclude)
+        if self._index_type != "ivf" or thresh == math.inf or self._saturated_share > _SATURATED_SWITCH:
+            d2, cand = index.search(emb, n_cand)
+            if self._index_type == "ivf":
+                self._saturated_share = float((d2[:, -1] < thresh).mean())
+            cand = torch.from_numpy(cand)
+            keep = (cand >= 0) & torch.from_numpy(d2 < thresh)
+            return self._select(cand, self._rerank(q_states, q_goals, cand, keep, exclude))
+        # IVF: the points within the threshold in the probed lists, then the top n_cand of the
+        # rows with more of them, in the same lists (what index.search does: quantizer + scan)
+        coarse_d, coarse_i = index.quantizer.search(emb, index.nprobe)
+        lims, _, ids = index.range_search_preassigned(emb, thresh, coarse_i, coarse_d)
+        lims = lims.astype(np.int64)
+        counts = np.diff(lims)
+        saturated = counts > n_cand
+        self._saturated_share = float(saturated.mean())
+        qid = np.repeat(np.arange(b), counts)
+        ok = ~saturated[qid]
+        pos = np.arange(ids.shape[0]) - lims[qid]
+        cand = np.full((b, n_cand), -1, dtype=np.int64)
+        cand[qid[ok], pos[ok]] = ids[ok]
+        keep = cand >= 0
+        rows = np.flatnonzero(saturated)
+        if rows.size:
+            d2_sat, cand_sat = index.search_preassigned(emb[rows], n_cand, coarse_i[rows], coarse_d[rows])
+            cand[rows] = cand_sat
+            keep[rows] = (cand_sat >= 0) & (d2_sat < thresh)
+        cand, keep = torch.from_numpy(cand), torch.from_numpy(keep)
+        return self._select(cand, self._rerank(q_states, q_goals, cand, keep, exclude))
+
+    def _pair_distances(self, q_states: Tensor, q_goals: Tensor, qid: Tensor, ids: Tensor) -> Tensor:
+        """Eq. 3 distances of the pairs ``(query qid[j], stored point ids[j])``, ``+inf`` where
+        ``>= radius`` (or NaN)."""
+        dist = augmented_distance(q_states[qid], q_goals[qid], self.states[ids], self.rel_goals[ids], self.state_weight)
+        return dist.masked_fill(~(dist < self.radius), math.inf)
+
+    def _rerank(self, q_states: Tensor, q_goals: Tensor, cand: Tensor, keep: Tensor, exclude: Tensor | None) -> Tensor:
+        """Eq. 3 distances ``[B, C]`` of the candidates ``cand`` ``[B, C]`` where ``keep``, ``+inf``
+        elsewhere, at or beyond the radius and at ``exclude``."""
         if exclude is not None:
-            if exclude.shape != (cand.shape[0],):
-                raise ValueError(f"exclude must be a LongTensor[B]=[{cand.shape[0]}], got {tuple(exclude.shape)}.")
-            invalid |= cand == exclude.to("cpu", torch.long).view(-1, 1)
-        return dist.masked_fill(invalid, math.inf)
+            keep = keep & (cand != exclude.view(-1, 1))
+        dist = torch.full(cand.shape, math.inf)
+        rows, cols = keep.nonzero(as_tuple=True)
+        if rows.numel():
+            dist[rows, cols] = self._pair_distances(q_states, q_goals, rows, cand[rows, cols])
+        return dist
+
+    def _select_ragged(
+        self, q_states: Tensor, q_goals: Tensor, lims: np.ndarray, ids: Tensor, exclude: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        """The ``n`` Eq. 3-closest of each query's range-search results (``lims``, ``ids``)."""
+        b, k_n = q_states.shape[0], self.num_neighbours
+        qid = torch.repeat_interleave(torch.arange(b), torch.from_numpy(np.diff(lims)))
+        if exclude is not None:
+            ok = ids != exclude[qid]
+            qid, ids = qid[ok], ids[ok]
+        dist = self._pair_distances(q_states, q_goals, qid, ids)
+        ok = torch.isfinite(dist)
+        qid, ids, dist = qid[ok], ids[ok], dist[ok]
+        order = torch.argsort(dist, stable=True)
+        order = order[torch.argsort(qid[order], stable=True)]  # by query, then by distance
+        qid, ids, dist = qid[order], ids[order], dist[order]
+        counts = torch.bincount(qid, minlength=b)
+        rank = torch.arange(qid.shape[0]) - (torch.cumsum(counts, 0) - counts)[qid]
+        top = rank < k_n
+        idx = torch.full((b, k_n), -1, dtype=torch.long)
+        out = torch.full((b, k_n), math.inf)
+        idx[qid[top], rank[top]] = ids[top]
+        out[qid[top], rank[top]] = dist[top]
+        return idx, out
 
     def _select(self, cand: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
         k_n = self.num_neighbours
@@ -485,40 +606,33 @@ class NeighbourIndex:
     def _make_output(self, idx: Tensor, dist: Tensor, ds: int, dg: int, device: torch.device) -> TensorDict:
         b, k_n = idx.shape
         mask = idx >= 0
-        safe = idx.clamp_min(0)
+        rows = idx[mask]  # the stored rows of the valid slots, in row-major slot order
+
+        def spread(x: Tensor) -> Tensor:
+            """``x[idx]`` ``[B, n, ...]`` with zeros at the invalid slots (gathers the valid rows only)."""
+            out = torch.zeros((b, k_n, *x.shape[1:]), dtype=x.dtype, device=x.device)
+            out[mask.to(x.device)] = x[rows.to(x.device)]
+            return out
+
         if self.num_points > 0:
-            keep = mask.unsqueeze(-1)
-            nb_state = torch.where(keep, self.states[safe], 0.0)
-            nb_goal = torch.where(keep, self.rel_goals[safe], 0.0)
+            nb_state, nb_goal = spread(self.states), spread(self.rel_goals)
         else:
             nb_state = torch.zeros(b, k_n, ds)
             nb_goal = torch.zeros(b, k_n, dg)
         td = TensorDict(
             {"index": idx, "distance": dist, "mask": mask, "state": nb_state, "rel_goal": nb_goal},
-            batch_size=[b, k_n],
-        ).to(device)
-        if self.payload is not None:
-            td.update(self._gather_payload(safe, mask, device))
-        return td
-
-    def _gather_payload(self, safe: Tensor, mask: Tensor, device: torch.device) -> TensorDictBase:
+            batch_size=[b, k_n], device=device,
+        )
         payload = self.payload
-        b, k_n = safe.shape
-        if payload.batch_size[0] == 0:
-            # nothing to gather from: zeros of the right shape and dtype
-            return payload.apply(
-                lambda x: torch.zeros((b, k_n, *x.shape[1:]), dtype=x.dtype, device=device),
-                batch_size=[b, k_n],
-            )
-        if payload.device is not None and payload.device.type != "cpu":
-            safe = safe.to(payload.device)
-        gathered = payload[safe]
-
-        def _zero_invalid(x: Tensor) -> Tensor:
-            keep = mask.to(x.device).view(b, k_n, *([1] * (x.dim() - 2)))
-            return torch.where(keep, x, torch.zeros((), dtype=x.dtype, device=x.device))
-
-        return gathered.apply(_zero_invalid).to(device)
+        if payload is not None:
+            if payload.batch_size[0] == 0:  # nothing to gather from: zeros of the right shape and dtype
+                gathered = payload.apply(
+                    lambda x: torch.zeros((b, k_n, *x.shape[1:]), dtype=x.dtype, device=device), batch_size=[b, k_n]
+                )
+            else:
+                gathered = payload.apply(spread, batch_size=[b, k_n])
+            td.update(gathered if gathered.device == device else gathered.to(device))
+        return td
 
     def __repr__(self) -> str:
         return (
