@@ -284,6 +284,24 @@ class TestSearchPaths:
             assert torch.equal(td["distance"], ref_dist)
         assert 0 < int(first["mask"].sum()) < first["mask"].numel()
 
+    def test_ivf_ties_between_duplicate_points_are_broken_as_before(self):
+        # every point stored three times (as the capped index draws a transition repeatedly):
+        # equal distances, which the selection must order as the top-k search's result did
+        s, g = _clustered(6000, num_blobs=40, spread=0.6, seed=31)
+        s, g = torch.cat([s, s, s]), torch.cat([g, g, g])
+        perm = torch.randperm(18_000, generator=torch.Generator().manual_seed(0))
+        index = NeighbourIndex(num_neighbours=8, radius=1.5, flat_max_size=1000)
+        index.build(s[perm], g[perm])
+        gen = torch.Generator().manual_seed(32)
+        qs = s[:500] + 0.3 * torch.randn(500, DS, generator=gen)
+        qg = g[:500] + 0.3 * torch.randn(500, DG, generator=gen)
+        ref_idx, ref_dist = _query_before_17dec(index, qs, qg)
+        assert (ref_dist[:, 1:] == ref_dist[:, :-1]).any()  # ties are there
+        for share in (0.0, 1.0):
+            index._saturated_share = share
+            td = index.query(qs, qg, gather=False)
+            assert torch.equal(td["index"], ref_idx) and torch.equal(td["distance"], ref_dist)
+
     @pytest.mark.parametrize("radius", [0.5, 2.0, math.inf])
     def test_flat_knn_equals_the_previous_implementation(self, radius):
         s, g = _clustered(3000, seed=4)

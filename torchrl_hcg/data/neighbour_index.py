@@ -532,12 +532,17 @@ class NeighbourIndex:
         # IVF: the points within the threshold in the probed lists, then the top n_cand of the
         # rows with more of them, in the same lists (what index.search does: quantizer + scan)
         coarse_d, coarse_i = index.quantizer.search(emb, index.nprobe)
-        lims, _, ids = index.range_search_preassigned(emb, thresh, coarse_i, coarse_d)
+        lims, d2, ids = index.range_search_preassigned(emb, thresh, coarse_i, coarse_d)
         lims = lims.astype(np.int64)
         counts = np.diff(lims)
         saturated = counts > n_cand
         self._saturated_share = float(saturated.mean())
         qid = np.repeat(np.arange(b), counts)
+        # each query's points in the order of index.search's result (ascending distance, ties by
+        # id): the candidate matrix is then the top-k one without its candidates beyond eps1,
+        # and the selection breaks ties between equal distances (duplicate points) alike
+        order = np.lexsort((ids, d2, qid))
+        d2, ids = d2[order], ids[order]
         ok = ~saturated[qid]
         pos = np.arange(ids.shape[0]) - lims[qid]
         cand = np.full((b, n_cand), -1, dtype=np.int64)
