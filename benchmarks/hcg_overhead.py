@@ -1,13 +1,18 @@
 """HCG's cost over HER on a 1e6-transition Fetch-sized buffer, measured in one run.
 
-    .venv/bin/python benchmarks/hcg_overhead.py            # full: 1e6 transitions
-    .venv/bin/python benchmarks/hcg_overhead.py --quick    # 1e5 transitions, fewer repeats
+    .venv/bin/python benchmarks/hcg_overhead.py                    # full: 1e6 transitions, batch 256
+    .venv/bin/python benchmarks/hcg_overhead.py --batch 256 5120   # also the paper's batch
+    .venv/bin/python benchmarks/hcg_overhead.py --quick            # 1e5 transitions, fewer repeats
 
-Prints, with the same buffer, networks and batch size:
+Prints, with the same buffer, networks and batch size, each ratio beside its goal:
   (1) one HCG training step (sampler + index query + bound + update) over one HER step,
-      median over interleaved repeats of a cycle of 40 steps (goal <= 1.5);
-  (2) the neighbour query latency for a batch of 256 and its recall@n against the exact
-      Eq. 3 search (goal <= 5 ms with recall >= 0.9);
+      median over interleaved repeats of a cycle of 40 steps, for each ``--batch``
+      (goal <= 1.5; the paper's batch, 5120, counts most);
+  (2) the neighbour query latency for a batch of 256 as the HCG step calls it (index,
+      distance and mask, ``gather=False``) and its recall@n against the exact Eq. 3
+      search (goal <= 5 ms with recall >= 0.9); info rows: the same query gathering the
+      neighbours' inputs and payload, the query of the largest ``--batch``, and recall with
+      ``search="range"`` and with ``ivf_nprobe`` 1;
   (3) the index rebuild time;
   (4) bf16 autocast for the neighbours' forward passes: time and the largest absolute
       difference of the Eq. 6 bound against fp32.
@@ -30,6 +35,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _synthetic import random_walk_episodes  # noqa: E402
 
+from torchrl_hcg.data.neighbour_index import SEARCH_MODES  # noqa: E402
+from torchrl_hcg.functional import augmented_distance  # noqa: E402
 from torchrl_hcg.objectives.bounds import lipschitz_bound  # noqa: E402
 from torchrl_hcg.objectives.hcg import NEIGHBOUR_DTYPES  # noqa: E402
 from torchrl_hcg.trainers import build_trainer  # noqa: E402
@@ -56,6 +63,51 @@ def _trainer(kind: str, size: int, seed: int, extra: dict, batch: int = 256, opt
         "hcg": extra,
     }
     return build_trainer(cfg)
+
+
+def _isa() -> str:
+    """The widest x86 vector extension of this CPU (``avx512f``, ``avx2`` or ``-``)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next(line for line in f if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return "-"
+    return next((f for f in ("avx512f", "avx2") if f in flags), "-")
+
+
+def _load() -> str:
+    try:
+        with open("/proc/loadavg") as f:
+            return " ".join(f.read().split()[:3])
+    except OSError:
+        return "-"
+
+
+def _recall(idx, nxt, approx) -> tuple[int, int]:
+    """``(hits, total)``: how many of the exact Eq. 3 search's neighbours of the queries a query
+    result ``approx`` found, and how many there are."""
+    s, g = idx.features(nxt["observation"], nxt["desired_goal"], nxt["achieved_goal"])
+    exact = idx.index.exact_query(s, g)
+    hits = sum(
+        len(set(approx["index"][i][approx["mask"][i]].tolist()) & set(exact["index"][i][exact["mask"][i]].tolist()))
+        for i in range(exact.shape[0])
+    )
+    return hits, int(exact["mask"].sum())
+
+
+def _topk_query(ni, states: torch.Tensor, rel_goals: torch.Tensor) -> torch.Tensor:
+    """The search of ``NeighbourIndex.query`` before 17 Dec 2026, for a same-run reference: the
+    ``candidate_factor * n`` embedded nearest candidates (FAISS top-k), all reranked by Eq. 3,
+    top ``n`` (returns the indices)."""
+    k_n = ni.num_neighbours
+    n_cand = min(ni.num_points, ni.candidate_factor * k_n)
+    _, cand = ni._search_index.search(ni._embed(states, rel_goals).numpy(), n_cand)
+    cand = torch.from_numpy(cand.astype("int64"))
+    safe = cand.clamp_min(0)
+    dist = augmented_distance(states, rel_goals, ni.states[safe], ni.rel_goals[safe], ni.state_weight)
+    dist = dist.masked_fill((cand < 0) | ~(dist < ni.radius), float("inf"))
+    dist, pos = dist.topk(min(k_n, n_cand), dim=1, largest=False, sorted=True)
+    return cand.gather(1, pos).masked_fill(torch.isinf(dist), -1)
 
 
 def _extend(trainer, n_episodes: int) -> None:
@@ -99,8 +151,12 @@ def parse_bench_args(doc: str, add_args=None):
 
 
 def _step_args(ap) -> None:
-    ap.add_argument("--batch", type=int, default=256,
-                    help="trainer.batch_size of the steps timed in (1) (the paper's scale: 5120); (2) queries 256")
+    ap.add_argument("--batch", type=int, nargs="+", default=[256],
+                    help="trainer.batch_size of the steps timed in (1), one row each (the paper's scale: 5120); "
+                         "(2) queries 256 and the largest")
+    ap.add_argument("--search", default="knn", choices=SEARCH_MODES,
+                    help="NeighbourIndex.search of the HCG steps timed (knn: the recipe's)")
+    ap.add_argument("--ivf-nprobe", type=int, default=None, help="hcg.ivf_nprobe (default: the recipe's, 2)")
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
                     help="optim.precision of both trainers (default fp32, the recipe's)")
 
@@ -108,55 +164,127 @@ def _step_args(ap) -> None:
 def main() -> None:
     args, size, repeats = parse_bench_args(__doc__, _step_args)
     n_eps = size // 50
-    print(f"machine: {_cpu()}, {torch.get_num_threads()} torch thread(s), faiss threads {args.threads}")
+    print(f"machine: {_cpu()} ({_isa()}), {torch.get_num_threads()} torch thread(s), faiss threads {args.threads}, "
+          f"load average {_load()}")
     print(f"torch {torch.__version__}, faiss {faiss.__version__}, python {platform.python_version()}")
     print(f"buffer: {size} transitions ({n_eps} synthetic FetchPush-sized episodes), batch {args.batch}, "
           f"optim.precision={args.precision}")
 
     optim = {"precision": args.precision}
-    her = _trainer("her", size, 0, {}, batch=args.batch, optim=optim)
-    hcg = _trainer("hcg", size, 0, {"neighbour_dtype": args.neighbour_dtype}, batch=args.batch, optim=optim)
+    extra = {"neighbour_dtype": args.neighbour_dtype}
+    if args.ivf_nprobe is not None:
+        extra["ivf_nprobe"] = args.ivf_nprobe
+    her = _trainer("her", size, 0, {}, batch=args.batch[0], optim=optim)
+    hcg = _trainer("hcg", size, 0, extra, batch=args.batch[0], optim=optim)
     _fill(her, n_eps)
     _fill(hcg, n_eps)
     hook = hcg.hooks[0]
+    idx = hook.index
+    idx.index.search = args.search
     step_dtype = hcg.loss.neighbour_dtype
-    print(f"HCG neighbours' forward passes in {step_dtype} (hcg.neighbour_dtype={args.neighbour_dtype})")
+    print(f"HCG neighbours' forward passes in {step_dtype} (hcg.neighbour_dtype={args.neighbour_dtype}); "
+          f"search={args.search}, ivf_nprobe={idx.index.ivf_nprobe}")
 
     # (3) rebuild time
     builds = []
     for _ in range(2):
         t0 = time.perf_counter()
-        hook.index.rebuild(hcg.replay_buffer)
+        idx.rebuild(hcg.replay_buffer)
         builds.append(time.perf_counter() - t0)
     hcg.loss.invalidate_cache()
     hook.update_curriculum()  # fit the curriculum so the sampler runs its SIR path
 
-    # (1) training step ratio, interleaved
-    _time_cycle(her), _time_cycle(hcg)  # warm-up
-    t_her, t_hcg = [], []
-    for _ in range(repeats):
-        t_her.append(_time_cycle(her))
-        t_hcg.append(_time_cycle(hcg))
-    m_her, m_hcg = statistics.median(t_her), statistics.median(t_hcg)
+    # (1) training step ratio at each batch size, interleaved
+    rows = []
+    for b in args.batch:
+        her.config.batch_size = hcg.config.batch_size = b
+        _time_cycle(her), _time_cycle(hcg)  # warm-up
+        t_her, t_hcg = [], []
+        for _ in range(repeats):
+            t_her.append(_time_cycle(her))
+            t_hcg.append(_time_cycle(hcg))
+        m_her, m_hcg = statistics.median(t_her), statistics.median(t_hcg)
+        rows.append((f"(1) HCG step / HER step, batch {b}", m_hcg / m_her, "<= 1.5", m_hcg / m_her <= 1.5,
+                     f"HCG {m_hcg * 1e3:.1f} ms, HER {m_her * 1e3:.1f} ms per gradient step "
+                     f"(median of {repeats} cycles of 40)"))
 
-    # (2) query latency and recall@n against exact Eq. 3 search
-    idx = hook.index
-    lat, recalls = [], []
-    for _ in range(repeats):
-        batch = hcg.replay_buffer.sample(256)
-        nxt = batch["next"]
-        t0 = time.perf_counter()
-        approx = idx.query(nxt)
-        lat.append(time.perf_counter() - t0)
-        s, g = idx.features(nxt["observation"], nxt["desired_goal"], nxt["achieved_goal"])
-        exact = idx.index.exact_query(s, g)
-        hits = sum(
-            len(set(approx["index"][i][approx["mask"][i]].tolist()) & set(exact["index"][i][exact["mask"][i]].tolist()))
-            for i in range(256)
-        )
-        total = int(exact["mask"].sum())
-        recalls.append(hits / total if total else float("nan"))
-    nb_per_query = float(exact["mask"].sum(-1).float().mean())
+    # (2) query latency (as the HCG step calls it, then gathering the payload) and recall@n
+    # 5 query batches per repeat, the same ones for every row; the two calls alternate which goes
+    # first (the second one finds the probed lists in the cache)
+    queries = [hcg.replay_buffer.sample(256)["next"] for _ in range(5 * repeats)]
+    lat, lat_gather, lat_ref, recalls = [], [], [], []
+    same = 0
+    for i, nxt in enumerate(queries):
+        calls = ("step", "gather", "ref") if i % 2 == 0 else ("ref", "gather", "step")
+        for call in calls:
+            t0 = time.perf_counter()
+            if call == "ref":  # features, then the search of before 17 Dec (same features as query's)
+                ref = _topk_query(idx.index, *idx.td_features(nxt))
+                lat_ref.append(time.perf_counter() - t0)
+            else:
+                got = idx.query(nxt, gather=call == "gather")
+                (lat_gather if call == "gather" else lat).append(time.perf_counter() - t0)
+                if call == "step":
+                    approx = got
+        same += int((approx["index"] == ref).all(-1).sum()) if args.search == "knn" else 0
+        recalls.append(_recall(idx, nxt, approx))
+    total = sum(n for _, n in recalls)
+    nb_per_query = total / (256 * len(queries))
+    # recall over all the queries (a median of per-batch recalls is noisy with few neighbours)
+    recall = sum(h for h, _ in recalls) / total if total else float("nan")
+    lat_ms = statistics.median(lat) * 1e3
+    rows += [
+        ("(2) query latency, batch 256 [ms]", lat_ms, "<= 5", lat_ms <= 5,
+         f"as the HCG step calls it (gather=False), median of {len(lat)}; index {idx.num_points} points, "
+         f"{idx.index.index_type}, {nb_per_query:.2f} exact neighbours/query"),
+        ("(2) recall@n vs exact Eq. 3", recall, ">= 0.9", recall >= 0.9,
+         f"n = {idx.index.num_neighbours}, eps1 = {idx.index.radius}, search={args.search}, "
+         f"over {len(queries)} x 256 queries"),
+        ("(2) query + gather, batch 256 [ms]", statistics.median(lat_gather) * 1e3, "info", True,
+         "gathering the neighbours' inputs and payload too"),
+        ("(2) query / top-k search of before", statistics.median(lat) / statistics.median(lat_ref), "info", True,
+         f"same queries, interleaved; the same neighbours in {same} of {256 * len(queries)} rows"
+         if args.search == "knn" else "same queries, interleaved"),
+    ]
+    big = max(args.batch)
+    if big != 256:
+        lat_big, lat_big_ref = [], []
+        for r in range(repeats):
+            nxt = hcg.replay_buffer.sample(big)["next"]
+            for call in ("step", "ref") if r % 2 == 0 else ("ref", "step"):
+                t0 = time.perf_counter()
+                if call == "step":
+                    idx.query(nxt, gather=False)
+                    lat_big.append(time.perf_counter() - t0)
+                else:
+                    _topk_query(idx.index, *idx.td_features(nxt))
+                    lat_big_ref.append(time.perf_counter() - t0)
+        m_big, m_big_ref = statistics.median(lat_big), statistics.median(lat_big_ref)
+        rows.append((f"(2) query latency, batch {big} [ms]", m_big * 1e3, "info", True,
+                     f"as the HCG step calls it (median of {repeats}); {m_big / m_big_ref:.2f} x the top-k "
+                     f"search of before ({m_big_ref * 1e3:.1f} ms), interleaved"))
+    # recall of the alternatives on the same kind of queries (search=range; ivf_nprobe 1)
+    ni = idx.index
+    alternatives = [("search=range", "range", None)]
+    if ni.index_type == "ivf" and ni._search_index.nprobe != 1:
+        alternatives.append(("ivf_nprobe=1", args.search, 1))
+    for name, mode, nprobe in alternatives:
+        saved = (ni.search, ni._search_index.nprobe if ni.index_type == "ivf" else None)
+        ni.search = mode
+        if nprobe is not None:
+            ni._search_index.nprobe = nprobe
+        alt_lat, alt_rec = [], []
+        for nxt in queries:
+            t0 = time.perf_counter()
+            got = idx.query(nxt, gather=False)
+            alt_lat.append(time.perf_counter() - t0)
+            alt_rec.append(_recall(idx, nxt, got))
+        ni.search = saved[0]
+        if saved[1] is not None:
+            ni._search_index.nprobe = saved[1]
+        alt_recall = sum(h for h, _ in alt_rec) / total if total else float("nan")
+        rows.append((f"(2) recall@n, {name}", alt_recall, "info", True,
+                     f"query {statistics.median(alt_lat) * 1e3:.2f} ms (batch 256)"))
 
     # (4) bf16 autocast for the neighbours' forward passes
     batch = hcg.replay_buffer.sample(256)
@@ -187,13 +315,7 @@ def main() -> None:
     )
     q_err = (values["torch.float32"][0] - values["torch.bfloat16"][0]).abs().max().item()
 
-    rows = [
-        ("(1) HCG step / HER step", m_hcg / m_her, "<= 1.5", m_hcg / m_her <= 1.5,
-         f"HCG {m_hcg * 1e3:.1f} ms, HER {m_her * 1e3:.1f} ms per gradient step (median of {repeats} cycles of 40)"),
-        ("(2) query latency, batch 256 [ms]", statistics.median(lat) * 1e3, "<= 5", statistics.median(lat) * 1e3 <= 5,
-         f"index {idx.num_points} points, {idx.index.index_type}, {nb_per_query:.1f} exact neighbours/query"),
-        ("(2) recall@n vs exact Eq. 3", statistics.median(recalls), ">= 0.9", statistics.median(recalls) >= 0.9,
-         f"n = {idx.index.num_neighbours}, eps1 = {idx.index.radius}"),
+    rows += [
         ("(3) index rebuild [s]", statistics.median(builds), "info", True,
          f"K = {idx.index.num_clusters} k-means + IVF"),
         ("(4) bf16/fp32 time, neighbour forwards", timings["torch.bfloat16"] / timings["torch.float32"], "info", True,
@@ -203,6 +325,7 @@ def main() -> None:
     for name, value, goal, ok, note in rows:
         flag = "" if goal == "info" else ("PASS" if ok else "FAIL")
         print(f"{name:40s} {value:9.3f}  goal {goal:7s} {flag:4s}  {note}")
+    print(f"load average at the end: {_load()}")
     if args.json:
         Path(args.json).write_text(
             json.dumps({r[0]: {"value": r[1], "goal": r[2], "note": r[4]} for r in rows}, indent=2)

@@ -6,7 +6,7 @@ the whole buffer (every transition under its original goal and once under a hind
 the default ``hindsight_fraction`` 0.5, M = 2N), and reports for each: the rebuild time, the
 query time of a batch of 256 next augmented states (median of ``--repeats``), and recall@8
 against the exact Eq. 3 search (:meth:`NeighbourIndex.exact_query`) of the same 256 queries,
-at several ``nprobe``.
+at several ``nprobe`` (and with ``--search range``, :class:`NeighbourIndex`'s ``search="range"``).
 
     nice -n 10 .venv/bin/python benchmarks/whole_buffer_index.py --episodes 10000   # M = 1e6
 """
@@ -43,16 +43,16 @@ def _cpu() -> str:
         return platform.processor() or "unknown CPU"
 
 
-def bench(rb, eps, norm, max_points: int | None, nprobes: list[int], repeats: int) -> None:
-    index = ReplayNeighbourIndex(norm, NeighbourIndex(seed=0), max_points=max_points,
+def bench(rb, eps, norm, max_points: int | None, nprobes: list[int], repeats: int, search: str = "knn") -> None:
+    index = ReplayNeighbourIndex(norm, NeighbourIndex(seed=0, search=search), max_points=max_points,
                                  generator=torch.Generator().manual_seed(1))
     t0 = time.perf_counter()
     index.rebuild(rb)
     build = time.perf_counter() - t0
     ni = index.index
     nlist = getattr(ni._search_index, "nlist", "-")
-    logger.info("max_points=%s: M=%d, %s index, nlist=%s, rebuild %.2f s", max_points, index.num_points,
-                ni.index_type, nlist, build)
+    logger.info("max_points=%s: M=%d, %s index, nlist=%s, search=%s, rebuild %.2f s", max_points, index.num_points,
+                ni.index_type, nlist, search, build)
     n = eps.shape[0]
     g = torch.Generator().manual_seed(2)
     qe, qt = torch.randint(n, (256,), generator=g), torch.randint(T, (256,), generator=g)
@@ -87,6 +87,8 @@ def main() -> None:
     ap.add_argument("--capped", type=int, default=100_000, help="the capped index to compare (0: skip)")
     ap.add_argument("--nprobe", type=int, nargs="+", default=[2, 4, 8])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--search", nargs="+", default=["knn"], choices=["knn", "range"],
+                    help="NeighbourIndex search modes to measure (knn: the recipe's)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logger.info("CPU: %s; torch threads %d, FAISS threads %d", _cpu(), torch.get_num_threads(),
@@ -97,9 +99,10 @@ def main() -> None:
     norm = GoalNormalizer(DS, DG)
     norm.update(eps["observation"].reshape(-1, DS), eps["desired_goal"].reshape(-1, DG),
                 eps["achieved_goal"].reshape(-1, DG))
-    if args.capped:
-        bench(rb, eps, norm, args.capped, args.nprobe[:1], args.repeats)
-    bench(rb, eps, norm, None, args.nprobe, args.repeats)
+    for search in args.search:
+        if args.capped:
+            bench(rb, eps, norm, args.capped, args.nprobe[:1], args.repeats, search)
+        bench(rb, eps, norm, None, args.nprobe, args.repeats, search)
 
 
 if __name__ == "__main__":

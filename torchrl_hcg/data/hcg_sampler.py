@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import NestedKey, TensorDict
+from tensordict import NestedKey
 from torchrl.data.replay_buffers.storages import Storage, TensorStorage
 
 from torchrl_hcg.data.curriculum import COMPONENT_LOG_PROB_IMPLS, ClusterSkewedGMM
@@ -307,16 +307,13 @@ class HCGSampler(HERSampler):
         rows' under ``"future"``, every row's under ``"pool"``."""
         if self.index.is_empty:
             return
-        index = self.index
-        td = TensorDict(
-            {
-                index.observation_key: read_storage(storage, self.observation_key, (ep, t)),
-                index.state_goal_key: read_storage(storage, self.state_goal_key, (ep, t)),
-                index.desired_goal_key: goals,
-            },
-            [ep.shape[0]],
+        # the index's features of (s_t, goal), as ReplayNeighbourIndex.assign computes them
+        # from a tensordict without a relative goal, without building one
+        s, g = self.index.features(
+            read_storage(storage, self.observation_key, (ep, t)), goals,
+            read_storage(storage, self.state_goal_key, (ep, t)),
         )
-        clusters = self.index.assign(td)
+        clusters = self.index.index.assign(s, g)
         k = self.index.index.num_clusters
         if self._he_counts is None or self._he_counts.numel() != k:
             self._he_counts = torch.zeros(k, dtype=torch.long)
