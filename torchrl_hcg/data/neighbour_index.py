@@ -507,7 +507,7 @@ class NeighbourIndex:
         float32 rounding (``inf`` for an infinite radius)."""
         if not math.isfinite(self.radius):
             return math.inf
-        q_sqnorm = float(np.square(emb, dtype=np.float64).sum(1).max())
+        q_sqnorm = float(np.einsum("ij,ij->i", emb, emb).max())
         return self.radius**2 * (1.0 + _SLACK_REL) + _SLACK_NORM * (self._max_sqnorm + q_sqnorm)
 
     def _search_neighbours(self, q_states: Tensor, q_goals: Tensor, exclude: Tensor | None) -> tuple[Tensor, Tensor]:
@@ -526,9 +526,9 @@ class NeighbourIndex:
             d2, cand = index.search(emb, n_cand)
             if self._index_type == "ivf":
                 self._saturated_share = float((d2[:, -1] < thresh).mean())
-            cand = torch.from_numpy(cand)
-            keep = (cand >= 0) & torch.from_numpy(d2 < thresh)
-            return self._select(cand, self._rerank(q_states, q_goals, cand, keep, exclude))
+            rows, cols = np.nonzero((cand >= 0) & (d2 < thresh))
+            dist = self._rerank(q_states, q_goals, cand.shape, rows, cols, cand[rows, cols], exclude)
+            return self._select(torch.from_numpy(cand), dist)
         # IVF: the points within the threshold in the probed lists, then the top n_cand of the
         # rows with more of them, in the same lists (what index.search does: quantizer + scan)
         coarse_d, coarse_i = index.quantizer.search(emb, index.nprobe)
@@ -544,17 +544,18 @@ class NeighbourIndex:
         order = np.lexsort((ids, d2, qid))
         d2, ids = d2[order], ids[order]
         ok = ~saturated[qid]
-        pos = np.arange(ids.shape[0]) - lims[qid]
+        rows, cols, ids = qid[ok], (np.arange(ids.shape[0]) - lims[qid])[ok], ids[ok]
         cand = np.full((b, n_cand), -1, dtype=np.int64)
-        cand[qid[ok], pos[ok]] = ids[ok]
-        keep = cand >= 0
-        rows = np.flatnonzero(saturated)
-        if rows.size:
-            d2_sat, cand_sat = index.search_preassigned(emb[rows], n_cand, coarse_i[rows], coarse_d[rows])
-            cand[rows] = cand_sat
-            keep[rows] = (cand_sat >= 0) & (d2_sat < thresh)
-        cand, keep = torch.from_numpy(cand), torch.from_numpy(keep)
-        return self._select(cand, self._rerank(q_states, q_goals, cand, keep, exclude))
+        cand[rows, cols] = ids
+        sat = np.flatnonzero(saturated)
+        if sat.size:
+            d2_sat, cand_sat = index.search_preassigned(emb[sat], n_cand, coarse_i[sat], coarse_d[sat])
+            cand[sat] = cand_sat
+            r, c = np.nonzero((cand_sat >= 0) & (d2_sat < thresh))
+            rows, cols = np.concatenate([rows, sat[r]]), np.concatenate([cols, c])
+            ids = np.concatenate([ids, cand_sat[r, c]])
+        dist = self._rerank(q_states, q_goals, cand.shape, rows, cols, ids, exclude)
+        return self._select(torch.from_numpy(cand), dist)
 
     def _pair_distances(self, q_states: Tensor, q_goals: Tensor, qid: Tensor, ids: Tensor) -> Tensor:
         """Eq. 3 distances of the pairs ``(query qid[j], stored point ids[j])``, ``+inf`` where
@@ -562,15 +563,19 @@ class NeighbourIndex:
         dist = augmented_distance(q_states[qid], q_goals[qid], self.states[ids], self.rel_goals[ids], self.state_weight)
         return dist.masked_fill(~(dist < self.radius), math.inf)
 
-    def _rerank(self, q_states: Tensor, q_goals: Tensor, cand: Tensor, keep: Tensor, exclude: Tensor | None) -> Tensor:
-        """Eq. 3 distances ``[B, C]`` of the candidates ``cand`` ``[B, C]`` where ``keep``, ``+inf``
-        elsewhere, at or beyond the radius and at ``exclude``."""
+    def _rerank(
+        self, q_states: Tensor, q_goals: Tensor, shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray,
+        ids: np.ndarray, exclude: Tensor | None,
+    ) -> Tensor:
+        """Eq. 3 distances ``[B, C]`` of the candidates ``ids`` at ``(rows, cols)`` of a candidate
+        matrix of ``shape``; ``+inf`` elsewhere, at or beyond the radius and at ``exclude``."""
+        rows, cols, ids = torch.from_numpy(rows), torch.from_numpy(cols), torch.from_numpy(ids)
         if exclude is not None:
-            keep = keep & (cand != exclude.view(-1, 1))
-        dist = torch.full(cand.shape, math.inf)
-        rows, cols = keep.nonzero(as_tuple=True)
+            other = ids != exclude[rows]
+            rows, cols, ids = rows[other], cols[other], ids[other]
+        dist = torch.full(shape, math.inf)
         if rows.numel():
-            dist[rows, cols] = self._pair_distances(q_states, q_goals, rows, cand[rows, cols])
+            dist[rows, cols] = self._pair_distances(q_states, q_goals, rows, ids)
         return dist
 
     def _select_ragged(
