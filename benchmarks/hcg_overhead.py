@@ -110,6 +110,28 @@ def _topk_query(ni, states: torch.Tensor, rel_goals: torch.Tensor) -> torch.Tens
     return cand.gather(1, pos).masked_fill(torch.isinf(dist), -1)
 
 
+def _use_previous_hcg(trainer) -> None:
+    """Makes an HCG trainer compute as before 17 Dec 2026 (``--compare-previous``): the SIR
+    weights' float32 Cholesky solves (``density_impl="cholesky32"``) and the neighbour search
+    of :func:`_topk_query` in ``NeighbourIndex.query`` (the same numbers, the old costs)."""
+    trainer.replay_buffer.sampler.density_impl = "cholesky32"
+    ni = trainer.hooks[0].index.index
+
+    def search(q_states, q_goals, exclude):
+        k_n = ni.num_neighbours
+        n_cand = min(ni.num_points, ni.candidate_factor * k_n)
+        _, cand = ni._search_index.search(ni._embed(q_states, q_goals).numpy(), n_cand)
+        cand = torch.from_numpy(cand.astype("int64"))
+        safe = cand.clamp_min(0)
+        dist = augmented_distance(q_states, q_goals, ni.states[safe], ni.rel_goals[safe], ni.state_weight)
+        invalid = (cand < 0) | ~(dist < ni.radius)
+        if exclude is not None:
+            invalid |= cand == exclude.view(-1, 1)
+        return ni._select(cand, dist.masked_fill(invalid, float("inf")))
+
+    ni._search_neighbours = search
+
+
 def _extend(trainer, n_episodes: int) -> None:
     """Writes ``n_episodes`` synthetic FetchPush-sized episodes, 2,000 at a time."""
     rb = trainer.replay_buffer
@@ -157,6 +179,9 @@ def _step_args(ap) -> None:
     ap.add_argument("--search", default="knn", choices=SEARCH_MODES,
                     help="NeighbourIndex.search of the HCG steps timed (knn: the recipe's)")
     ap.add_argument("--ivf-nprobe", type=int, default=None, help="hcg.ivf_nprobe (default: the recipe's, 2)")
+    ap.add_argument("--compare-previous", action="store_true",
+                    help="(1) also times a third trainer computing HCG as before 17 Dec 2026 (SIR weights and "
+                         "neighbour search), interleaved with the other two")
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
                     help="optim.precision of both trainers (default fp32, the recipe's)")
 
@@ -178,6 +203,14 @@ def main() -> None:
     hcg = _trainer("hcg", size, 0, extra, batch=args.batch[0], optim=optim)
     _fill(her, n_eps)
     _fill(hcg, n_eps)
+    prev = None
+    if args.compare_previous:
+        prev = _trainer("hcg", size, 0, extra, batch=args.batch[0], optim=optim)
+        _fill(prev, n_eps)
+        _use_previous_hcg(prev)
+        prev.hooks[0].index.rebuild(prev.replay_buffer)
+        prev.loss.invalidate_cache()
+        prev.hooks[0].update_curriculum()
     hook = hcg.hooks[0]
     idx = hook.index
     idx.index.search = args.search
@@ -196,17 +229,22 @@ def main() -> None:
 
     # (1) training step ratio at each batch size, interleaved
     rows = []
+    trainers = {"her": her, "hcg": hcg, **({"previous": prev} if prev is not None else {})}
     for b in args.batch:
-        her.config.batch_size = hcg.config.batch_size = b
-        _time_cycle(her), _time_cycle(hcg)  # warm-up
-        t_her, t_hcg = [], []
-        for _ in range(repeats):
-            t_her.append(_time_cycle(her))
-            t_hcg.append(_time_cycle(hcg))
-        m_her, m_hcg = statistics.median(t_her), statistics.median(t_hcg)
-        rows.append((f"(1) HCG step / HER step, batch {b}", m_hcg / m_her, "<= 1.5", m_hcg / m_her <= 1.5,
-                     f"HCG {m_hcg * 1e3:.1f} ms, HER {m_her * 1e3:.1f} ms per gradient step "
+        times = {name: [] for name in trainers}
+        for t in trainers.values():
+            t.config.batch_size = b
+            _time_cycle(t)  # warm-up
+        for r in range(repeats):
+            for name in list(trainers) if r % 2 == 0 else list(trainers)[::-1]:
+                times[name].append(_time_cycle(trainers[name]))
+        m = {name: statistics.median(v) for name, v in times.items()}
+        rows.append((f"(1) HCG step / HER step, batch {b}", m["hcg"] / m["her"], "<= 1.5", m["hcg"] / m["her"] <= 1.5,
+                     f"HCG {m['hcg'] * 1e3:.1f} ms, HER {m['her'] * 1e3:.1f} ms per gradient step "
                      f"(median of {repeats} cycles of 40)"))
+        if prev is not None:
+            rows.append((f"(1) as before 17 Dec / HER, batch {b}", m["previous"] / m["her"], "info", True,
+                         f"{m['previous'] * 1e3:.1f} ms per step; HCG now / before: {m['hcg'] / m['previous']:.3f}"))
 
     # (2) query latency (as the HCG step calls it, then gathering the payload) and recall@n
     # 5 query batches per repeat, the same ones for every row; the two calls alternate which goes
@@ -235,7 +273,8 @@ def main() -> None:
     lat_ms = statistics.median(lat) * 1e3
     rows += [
         ("(2) query latency, batch 256 [ms]", lat_ms, "<= 5", lat_ms <= 5,
-         f"as the HCG step calls it (gather=False), median of {len(lat)}; index {idx.num_points} points, "
+         f"as the HCG step calls it (gather=False), median of {len(lat)} (min {min(lat) * 1e3:.2f}); "
+         f"index {idx.num_points} points, "
          f"{idx.index.index_type}, {nb_per_query:.2f} exact neighbours/query"),
         ("(2) recall@n vs exact Eq. 3", recall, ">= 0.9", recall >= 0.9,
          f"n = {idx.index.num_neighbours}, eps1 = {idx.index.radius}, search={args.search}, "
