@@ -516,6 +516,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
             num_candidates=h.num_candidates,
             candidate_pool=h.candidate_pool,
             pool_candidates=h.pool_candidates,
+            density_impl=h.density_impl,
             curriculum=ClusterSkewedGMM(alpha=float(h.alpha), device=ctx["device"]),
         )
     else:

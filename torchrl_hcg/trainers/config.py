@@ -34,6 +34,7 @@ import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from torchrl_hcg.data.curriculum import COMPONENT_LOG_PROB_IMPLS
 from torchrl_hcg.data.hcg_sampler import CANDIDATE_POOLS
 from torchrl_hcg.data.hcg_updater import P_VE_POINTS
 from torchrl_hcg.data.her import STRATEGIES
@@ -188,6 +189,9 @@ class HCGConfig:
     # stored goals (the pool p_ve counts)
     candidate_pool: str = _f("future", choices=CANDIDATE_POOLS)
     pool_candidates: int = _f(8, ge=0)  # candidate_pool=pool: goals of uniformly drawn stored transitions per row
+    # SIR weights' Gaussian densities: quadratic (one float64 product, fast) | cholesky32 (the float32
+    # computation before 17 Dec 2026, which reproduces earlier runs' draws bit for bit)
+    density_impl: str = _f("quadratic", choices=COMPONENT_LOG_PROB_IMPLS)
     # auto: bfloat16 on a CPU with native bf16, else float32
     neighbour_dtype: str = _f("auto", choices=NEIGHBOUR_DTYPES)
     candidate_factor: int = _f(4, ge=1)  # FAISS candidates per neighbour, reranked by Eq. 3
