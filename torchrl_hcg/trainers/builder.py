@@ -1,6 +1,7 @@
 """Builds a trainer from a (hydra/OmegaConf or plain dict) config: envs, models, buffer, loss."""
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import random
@@ -33,6 +34,7 @@ from torchrl_hcg.objectives.hcg import HCGDDPGLoss, resolve_neighbour_dtype
 from torchrl_hcg.trainers.config import merge_config, resolve_device
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer, LoopConfig
 from torchrl_hcg.trainers.hcg import HCGHook
+from torchrl_hcg.trainers.overlap import ENDLESS_FRAMES, has_ray, ray_init_config
 
 logger = logging.getLogger(__name__)
 
@@ -105,6 +107,22 @@ def validate_config(cfg: Any) -> DictConfig:
             f"Config field env.envs_per_worker={per_worker}: trainer.episodes_per_cycle={per_cycle} must be a "
             f"multiple of env.num_workers * env.envs_per_worker = {workers * per_worker}."
         )
+    env = cfg.env
+    if env.ray_address is not None and env.backend != "ray":
+        raise ValueError(
+            f"Config field env.ray_address={env.ray_address!r} is for env.backend=ray "
+            f"(got env.backend={env.backend!r})."
+        )
+    if env.backend == "ray":
+        if not has_ray():
+            raise ValueError(
+                "Config field env.backend='ray' needs the ray package: pip install 'torchrl-hcg[distributed]'."
+            )
+        if resolve_device(cfg.device).type != "cpu":
+            raise ValueError(
+                f"Config field env.backend='ray' with device={cfg.device!r}: the Ray collectors run the policy on "
+                "their machines' cpus and a learner on a GPU with them is not supported yet; use device=cpu."
+            )
     return cfg
 
 
@@ -219,6 +237,9 @@ def make_collector(
     *,
     direct_policy: bool = True,
     device: torch.device | str | None = None,
+    collection: str = "sync",
+    backend: str = "local",
+    ray_address: str | None = None,
 ):
     """A TorchRL collector: in-process for one worker, ``MultiSyncCollector`` for several.
 
@@ -230,6 +251,17 @@ def make_collector(
     computation and draws). ``device`` is the policy's device (the learner's): with a GPU,
     the envs stay on the cpu and the collector moves each step's observations to the policy
     and its actions back, storing the steps on ``device`` (:func:`collector_devices`).
+
+    ``collection="overlap"`` (see :mod:`torchrl_hcg.trainers.overlap`) always runs the envs in
+    worker processes (a ``MultiSyncCollector``, also for one worker) on a copy of ``policy``:
+    the workers see new weights only when they are sent
+    (``collector.update_policy_weights_(policy)``), never while the learner changes its own.
+    ``backend="ray"`` gives TorchRL's :class:`~torchrl.collectors.distributed.RayCollector` of
+    ``num_workers`` remote :class:`~torchrl.collectors.Collector` s (one CPU each), on the Ray
+    cluster at ``ray_address`` or a local Ray instance (:func:`~torchrl_hcg.trainers.overlap.ray_init_config`);
+    each actor holds its own copy of the policy, sent new weights the same way. To keep the
+    learner's module the weights are sent from, wrap ``policy`` first
+    (``_DirectPolicy(policy)``, ``direct_policy=False``), as :func:`build_trainer` does.
 
     Examples:
         >>> from tensordict.nn import TensorDictModule
@@ -246,7 +278,17 @@ def make_collector(
     if direct_policy and isinstance(policy, TensorDictModuleBase):
         policy = _DirectPolicy(policy)
     devices = collector_devices(device)
-    if num_workers == 1:
+    if backend == "ray":
+        return _make_ray_collector(env_fn, policy, frames_per_batch, num_workers, seed, ray_address)
+    if backend != "local":
+        raise ValueError(f"backend={backend!r} is unknown; expected 'local' or 'ray'.")
+    if collection == "overlap":
+        # the workers' own copy of the weights (the learner changes its own during collection)
+        collector = MultiSyncCollector(
+            [env_fn] * num_workers, copy.deepcopy(policy), frames_per_batch=frames_per_batch, total_frames=-1,
+            cat_results="stack", auto_register_policy_transforms=False, **devices,
+        )
+    elif num_workers == 1:
         collector = Collector(
             env_fn, policy, frames_per_batch=frames_per_batch, total_frames=-1, auto_register_policy_transforms=False,
             **devices,
@@ -256,6 +298,29 @@ def make_collector(
             [env_fn] * num_workers, policy, frames_per_batch=frames_per_batch, total_frames=-1, cat_results="stack",
             auto_register_policy_transforms=False, **devices,
         )
+    collector.set_seed(seed)
+    return collector
+
+
+def _make_ray_collector(
+    env_fn: Callable[[], EnvBase], policy: Any, frames_per_batch: int, num_workers: int, seed: int,
+    ray_address: str | None,
+):
+    """TorchRL's RayCollector of ``num_workers`` remote ``Collector`` s, gathering
+    ``frames_per_batch / num_workers`` steps each per batch and stacked (``sync=True``)."""
+    from torchrl.collectors import Collector
+    from torchrl.collectors.distributed import RayCollector
+
+    if frames_per_batch % num_workers:
+        raise ValueError(f"{frames_per_batch} frames per batch do not split over {num_workers} Ray collectors.")
+    init = ray_init_config(ray_address, num_workers)
+    logger.info("Ray collectors: %d remote collectors, ray.init(%s)", num_workers, init)
+    collector = RayCollector(
+        [env_fn] * num_workers, policy, frames_per_batch=frames_per_batch, total_frames=ENDLESS_FRAMES,
+        collector_class=Collector, sync=True, ray_init_config=init,
+        remote_configs={"num_cpus": 1, "num_gpus": 0},
+        collector_kwargs={"auto_register_policy_transforms": False},
+    )
     collector.set_seed(seed)
     return collector
 
@@ -378,7 +443,14 @@ def build_trainer(
     per_worker = int(cfg.env.envs_per_worker)
     # envs_per_worker > 1: one batched env per worker (one policy call per step for all)
     collector_env_fn = env_fn if per_worker == 1 else _env_factory(name, seed, ENV_DEVICE, env_kwargs, per_worker)
-    collector = make_collector(collector_env_fn, behaviour, loop.episodes_per_cycle * T, workers, seed, device=device)
+    collection, backend = str(cfg.env.collection), str(cfg.env.backend)
+    collector_policy = _DirectPolicy(behaviour)  # the learner's: what the collector's copy is sent from
+    collector = make_collector(
+        collector_env_fn, collector_policy, loop.episodes_per_cycle * T, workers, seed, device=device,
+        direct_policy=False, collection=collection, backend=backend, ray_address=cfg.env.ray_address,
+    )
+    own_copy = collection == "overlap" or backend == "ray"  # the collector's policy is a copy: weights are sent
+    logger.info("collection=%s on %s collectors (%d workers)", collection, backend, workers)
     eval_env = make_eval_env(name, seed, ENV_DEVICE, env_kwargs, int(cfg.trainer.eval_envs),
                              cfg.trainer.eval_seed)
     return GoalDDPGTrainer(
@@ -404,6 +476,8 @@ def build_trainer(
         sample_block=bool(cfg.optim.sample_block),
         compile=compile_update,
         device=device,
+        collection=collection,
+        collector_policy=collector_policy if own_copy else None,
     )
 
 

@@ -41,6 +41,7 @@ from torchrl_hcg.modules import GOAL_INPUTS
 from torchrl_hcg.objectives.bounds import BOUND_MODES, FAMILIARITY_RULES
 from torchrl_hcg.objectives.ddpg import PRECISIONS
 from torchrl_hcg.objectives.hcg import NEIGHBOUR_DTYPES
+from torchrl_hcg.trainers.overlap import COLLECTIONS, COLLECTOR_BACKENDS
 from torchrl_hcg.utils.run_logger import BACKENDS, WANDB_MODES
 
 __all__ = [
@@ -106,6 +107,15 @@ class EnvConfig:
     # (other episodes than 1); see benchmarks/README.md (a)
     envs_per_worker: int = _f(1, ge=1)
     kwargs: dict[str, Any] = _f(factory=dict)  # passed to make_goal_env (gym.make kwargs, or PointMassGoalEnv options)
+    # sync: collect a cycle's episodes, then train on them (exact, the default) | overlap: collect the next
+    # cycle's episodes in the collector's processes while the learner trains on this one's (network weights
+    # one cycle behind; not bit-exact on resume); torchrl_hcg/trainers/overlap.py, README.md
+    collection: str = _f("sync", choices=COLLECTIONS)
+    # local: env workers on this machine | ray: TorchRL's RayCollector, env.num_workers Ray actors (needs the
+    # distributed extra, device=cpu)
+    backend: str = _f("local", choices=COLLECTOR_BACKENDS)
+    # env.backend=ray: the cluster to join (auto, host:6379 or ray://host:10001); null: a local Ray instance
+    ray_address: str | None = None
 
 
 @dataclass

@@ -13,7 +13,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -34,6 +34,7 @@ from torchrl_hcg.trainers.checkpoint import (
     verify_generation,
 )
 from torchrl_hcg.trainers.finite import NonFiniteError, check_cycle, check_episodes, check_parameters
+from torchrl_hcg.trainers.overlap import COLLECTIONS, BackgroundCollection
 
 logger = logging.getLogger(__name__)
 
@@ -269,6 +270,22 @@ class GoalDDPGTrainer:
     collected (:func:`resume_seed`) instead, so that a resume does not replay the goals
     of the run's first episodes.
 
+    With ``collection="overlap"`` the collector (its own processes, or Ray actors) gathers
+    cycle ``k + 1``'s episodes while the learner runs cycle ``k``'s gradient steps: they are
+    collected with the network weights of before those steps (one cycle behind; the
+    normaliser includes cycle ``k``'s episodes, as in ``sync``), except the first cycle of
+    each epoch, collected with the current weights (nothing is collected across an
+    evaluation and checkpoint). Episodes, counters, hooks and NaN checks are as in ``sync``.
+    A checkpoint taken while a batch is in flight (``save_checkpoint`` from ``on_cycle``)
+    first waits for it and saves it, unstored, with the state: the resumed run stores it as
+    the next cycle's, so no episode is lost or stored twice. An overlapped run is
+    deterministic for its seed, and a resume continues it with the same episodes on the
+    local backend in our tests, but that is not guaranteed (a Ray cluster's actors, for one,
+    need not be rebuilt in the same order): compare such runs as statistics, not bit for bit.
+    The per-epoch metric ``time/collect_wait_s`` (both modes) is the mean time per cycle the
+    learner waited for its episodes: in ``sync`` the whole collection, in ``overlap`` the
+    part of it the previous cycle's updates did not hide.
+
     Args:
         collector: an iterable TorchRL collector yielding ``episodes_per_cycle·T`` steps.
         replay_buffer: the episode buffer (:func:`~torchrl_hcg.data.make_episode_buffer`).
@@ -310,6 +327,16 @@ class GoalDDPGTrainer:
             the device of the loss's parameters. Collected episodes not already there (a
             collector storing elsewhere) are moved to it before they are stored; the
             evaluation rollouts move each step from ``eval_env``'s device to the policy's.
+        collection: ``"sync"`` (default: collect, then train; the exact loop) or
+            ``"overlap"`` (collect the next cycle's episodes while training; see above).
+            ``overlap`` needs a collector whose envs run outside this process and that
+            holds its own copy of the weights (:func:`~torchrl_hcg.trainers.builder.make_collector`
+            with ``collection="overlap"``), given ``collector_policy``.
+        collector_policy: the learner's module whose weights and buffers :meth:`sync_policy`
+            sends to a collector holding its own copy of the policy
+            (``collector.update_policy_weights_(collector_policy)``): an overlapped or a Ray
+            collector. ``None`` (default): ``update_policy_weights_()``, for a collector
+            sharing the learner's policy (in-process, or multiprocess with shared memory).
     """
 
     def __init__(
@@ -337,11 +364,27 @@ class GoalDDPGTrainer:
         sample_block: bool = False,
         compile: bool = False,
         device: torch.device | str | None = None,
+        collection: str = "sync",
+        collector_policy: torch.nn.Module | None = None,
     ) -> None:
         self.config = config or LoopConfig()
         self.config.validate()
         if not 0.0 <= polyak < 1.0:
             raise ValueError(f"polyak must be in [0, 1), got {polyak}.")
+        if collection not in COLLECTIONS:
+            raise ValueError(f"collection={collection!r} is unknown; expected one of {list(COLLECTIONS)}.")
+        if collection == "overlap" and (collector_policy is None or not _is_multi(collector)):
+            raise ValueError(
+                "collection='overlap' needs a collector whose envs run in other processes (a multiprocess or Ray "
+                "collector) holding its own copy of the policy, and the learner's collector_policy to send weights "
+                "from: build it with make_collector(..., collection='overlap')."
+            )
+        self.collection = collection
+        self.collector_policy = collector_policy
+        self._background = BackgroundCollection()
+        self._pending_batch: TensorDictBase | None = None  # collected, not yet stored (a checkpoint's batch in flight)
+        self._wait_s = 0.0  # time the learner waited for episodes, this epoch
+        self._collector_s = 0.0  # time the collector took for them (overlap: measured in the background)
         self.collector = collector
         self.replay_buffer = replay_buffer
         self.loss = loss
@@ -383,10 +426,13 @@ class GoalDDPGTrainer:
 
     # ------------------------------------------------------------------ steps
     def collect(self) -> TensorDictBase:
-        """Collects one cycle of episodes, stores them, updates the normaliser."""
-        if self._iter is None:
-            self._iter = iter(self.collector)
-        batch = next(self._iter)
+        """Collects one cycle of episodes, stores them, updates the normaliser.
+
+        With ``collection="overlap"`` the episodes are those collected in the background
+        since :meth:`collect_ahead` (collected now if none are in flight)."""
+        t0 = time.perf_counter()
+        batch = self._next_batch()
+        self._wait_s += time.perf_counter() - t0
         episodes = split_episodes(batch, self.horizon)
         if episodes.device != self.device:  # a collector storing on another device than the learner's
             episodes = episodes.to(self.device)
@@ -404,6 +450,58 @@ class GoalDDPGTrainer:
                 hook.after_extend(self, episodes)
         self._train_success = episodes.get(("next", "is_success"))[:, -1].float().mean().item()
         return episodes
+
+    def _next_batch(self) -> TensorDictBase:
+        if self._pending_batch is not None:  # collected before a checkpoint, stored now
+            batch, self._pending_batch = self._pending_batch, None
+            return batch
+        if self.collection == "sync":
+            if self._iter is None:
+                if self.collector_policy is not None:  # remote copies of the policy: the learner's weights first
+                    self.sync_policy()
+                self._iter = iter(self.collector)
+            t0 = time.perf_counter()
+            batch = next(self._iter)
+            self._collector_s += time.perf_counter() - t0
+            return batch
+        if not self._background.in_flight:
+            self.collect_ahead()
+        batch, seconds = self._background.wait()
+        self._collector_s += seconds
+        return batch
+
+    def collect_ahead(self) -> None:
+        """Sends the current weights to the collector and starts collecting the next cycle's
+        episodes in the background (``collection="overlap"``); :meth:`collect` takes them.
+
+        Raises:
+            RuntimeError: with ``collection="sync"``, or a batch is already in flight.
+        """
+        if self.collection != "overlap":
+            raise RuntimeError("collect_ahead() needs collection='overlap'.")
+        if self._pending_batch is not None:
+            raise RuntimeError("A collected batch waits to be stored: collect() it first.")
+        self.sync_policy()  # nothing is in flight: the workers read the new weights from their next step on
+        if self._iter is None:
+            self._iter = iter(self.collector)
+        self._background.start(self._iter)
+
+    def _drain(self) -> None:
+        """Waits for the batch in flight and keeps it, unstored, for the next :meth:`collect`
+        (and for :meth:`state_dict`): nothing is collected behind the state's back."""
+        if self._background.in_flight:
+            self._pending_batch, seconds = self._background.wait()
+            self._collector_s += seconds
+
+    def _drop_in_flight(self) -> None:
+        """Waits for the batch in flight (if any) and discards it: its episodes are collected
+        again (after a rewind of the envs) or never used (the run stopped)."""
+        if self._background.in_flight:
+            try:
+                self._background.wait()
+            except Exception as err:  # noqa: BLE001 - the run is stopping or rewinding anyway
+                logger.debug("the discarded batch in flight failed: %s", err)
+        self._pending_batch = None
 
     def update(self) -> dict[str, float]:
         """``updates_per_cycle`` gradient steps, then one target-network update."""
@@ -447,9 +545,14 @@ class GoalDDPGTrainer:
 
     def sync_policy(self) -> None:
         """Sends the new weights and normaliser statistics to the collector's workers
-        (a no-op for an in-process collector, which uses the trainer's policy object)."""
+        (a no-op for an in-process collector, which uses the trainer's policy object): those
+        of ``collector_policy`` when the collector holds its own copy of the policy."""
         update = getattr(self.collector, "update_policy_weights_", None)
-        if update is not None:
+        if update is None:
+            return
+        if self.collector_policy is not None:
+            update(self.collector_policy)
+        else:
             update()
 
     @torch.no_grad()
@@ -464,18 +567,32 @@ class GoalDDPGTrainer:
 
     # ------------------------------------------------------------------ loop
     def train(self) -> list[dict]:
+        """Runs the loop up to ``config.epochs`` epochs and returns the per-epoch metrics."""
+        try:
+            return self._train()
+        except BaseException:
+            self._drop_in_flight()  # no collector thread is left running behind an error
+            raise
+
+    def _train(self) -> list[dict]:
         cfg = self.config
+        overlap = self.collection == "overlap"
         while self.counters.epoch < cfg.epochs:
             t0 = time.perf_counter()
             t_collect = t_update = 0.0
+            self._wait_s = self._collector_s = 0.0
+            cycles0 = self.counters.cycle
             steps0, grads0 = self.counters.env_steps, self.counters.grad_steps
             while self.counters.cycle < cfg.cycles_per_epoch:
                 tc = time.perf_counter()
                 self.collect()  # checks the new episodes for NaN before storing them
                 tu = time.perf_counter()
+                if overlap and self.counters.cycle < cfg.cycles_per_epoch - 1:
+                    self.collect_ahead()  # the next cycle's episodes, with the weights of before these updates
                 losses = self.update()
                 check_cycle(self, losses, None)  # losses, targets, parameters: a NaN stops the run here
-                self.sync_policy()
+                if not overlap:
+                    self.sync_policy()
                 te = time.perf_counter()
                 for hook in self.hooks:
                     if isinstance(hook, AfterCycleHook):
@@ -498,6 +615,8 @@ class GoalDDPGTrainer:
             self.counters.cycle = 0
             elapsed = time.perf_counter() - t0
             self.counters.wall_time += elapsed
+            cycles = max(cfg.cycles_per_epoch - cycles0, 1)
+            collector_s = self._collector_s if overlap else t_collect
             metrics.update(
                 {
                     "epoch": self.counters.epoch,
@@ -506,9 +625,10 @@ class GoalDDPGTrainer:
                     "grad_steps": self.counters.grad_steps,
                     "wall_time": self.counters.wall_time,
                     "train/success_rate": getattr(self, "_train_success", float("nan")),
-                    "time/env_steps_per_s": (self.counters.env_steps - steps0) / max(t_collect, 1e-9),
+                    "time/env_steps_per_s": (self.counters.env_steps - steps0) / max(collector_s, 1e-9),
                     "time/updates_per_s": (self.counters.grad_steps - grads0) / max(t_update, 1e-9),
                     "time/epoch_s": elapsed,
+                    "time/collect_wait_s": self._wait_s / cycles,
                     **{f"train/{k}": v for k, v in self._last_losses.items()},
                 }
             )
@@ -538,8 +658,14 @@ class GoalDDPGTrainer:
     def state_dict(self) -> dict[str, Any]:
         """The trainer's state: tensors, numbers, strings and containers of them (numpy RNG
         states included, converted by :func:`~torchrl_hcg.trainers.checkpoint.save_state`),
-        so that a checkpoint loads with ``torch.load(weights_only=True)``."""
+        so that a checkpoint loads with ``torch.load(weights_only=True)``. A batch being
+        collected in the background is waited for first and saved unstored
+        (``pending_batch``): the next :meth:`collect` (or a resumed run's) stores it."""
+        self._drain()
+        pending = self._pending_batch
         return {
+            "pending_batch": None if pending is None else {
+                "data": pending.to_dict(), "batch_size": list(pending.batch_size)},
             "loss": self.loss.state_dict(),
             "actor_optim": self.actor_optim.state_dict(),
             "critic_optim": self.critic_optim.state_dict(),
@@ -590,7 +716,10 @@ class GoalDDPGTrainer:
                      list_of_kwargs=[{"process_rng": True}] * len(states))
         else:
             c.cascade_execute("env.rewind_reset", states[0], process_rng=False)
-        c.reset()
+        if hasattr(c, "reset"):
+            c.reset()
+        else:  # TorchRL's RayCollector: each remote collector resets its envs
+            c.map_fn("reset")
         return True
 
     def _eval_rng_state(self) -> dict | None:
@@ -632,6 +761,10 @@ class GoalDDPGTrainer:
         if state.get("eval_env_rng") is not None:
             set_env_rng_state(self.eval_env, state["eval_env_rng"])
         # the training envs back to their state at the save (their next episodes are the saved run's)
+        self._drop_in_flight()  # collected from the envs' old state: recollected after the rewind
+        pending = state.get("pending_batch")
+        if pending is not None:
+            self._pending_batch = TensorDict(pending["data"], batch_size=pending["batch_size"])
         self._collector_rewound = self._rewind_collector(state.get("collector_envs"))
         if self._collector_rewound:
             self._iter = None
