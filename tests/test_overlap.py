@@ -272,7 +272,7 @@ def test_overlap_checkpoint_with_a_batch_in_flight_stores_it_once(tmp_path):
     def save_in_flight(trainer):
         if trainer.counters.epoch == 0 and trainer.counters.cycle == 1:
             assert trainer._background.in_flight  # cycle 1's episodes are being collected
-            trainer.save_checkpoint(tmp_path)
+            trainer.save_checkpoint(tmp_path / "in_flight")  # the run's own checkpoints go on in tmp_path
             saved["episodes"] = trainer.counters.episodes
             assert trainer._pending_batch is not None and not trainer._background.in_flight
 
@@ -285,9 +285,9 @@ def test_overlap_checkpoint_with_a_batch_in_flight_stores_it_once(tmp_path):
         went_on = trainers[-1]
         went_on.train()
         assert saved["episodes"] == 2  # the batch in flight was not stored by the save
-        trainers.append(build_trainer(_resumable(1, epochs=2), run_dir=tmp_path))
+        trainers.append(build_trainer(_resumable(1, epochs=2)))
         resumed = trainers[-1]
-        resumed.load_checkpoint(tmp_path)
+        resumed.load_checkpoint(tmp_path / "in_flight")
         assert resumed._pending_batch is not None and resumed.counters.episodes == 2
         resumed.train()
         for t in (went_on, resumed):
@@ -318,7 +318,7 @@ def ray_cluster():
 def test_ray_collectors_train_on_whole_episodes_with_exact_counts(ray_cluster, tmp_path, collection):
     """Two Ray actors (TorchRL's RayCollector) collect for the trainer, in either collection:
     whole episodes, each stored once, exact counters, the learner's weights sent to both;
-    a checkpoint resumes on new actors without losing or duplicating episodes."""
+    a checkpoint resumes on new actors without losing or duplicating episodes (overlap)."""
     def cfg(**t):
         c = _cfg(collection, workers=2, **{"epochs": 1, "cycles_per_epoch": 2, "episodes_per_cycle": 4, **t})
         c["env"]["backend"] = "ray"
@@ -340,8 +340,11 @@ def test_ray_collectors_train_on_whole_episodes_with_exact_counts(ray_cluster, t
             for key, value in learner.items():
                 assert torch.equal(remote[key], value), key
         trainer.collector.shutdown()
+        if collection == "sync":
+            return  # the resume below does not depend on the collection
         trainers.append(build_trainer(cfg(epochs=2), run_dir=tmp_path))
         resumed = trainers[-1]
+        resumed.hooks.append(_Seen())  # as the saved trainer's hooks (no state)
         resumed.load_checkpoint(tmp_path)
         assert resumed._collector_rewound  # the actors' envs were put back to their state at the checkpoint
         resumed.train()

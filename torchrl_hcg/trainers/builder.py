@@ -321,7 +321,8 @@ def _make_ray_collector(
         remote_configs={"num_cpus": 1, "num_gpus": 0},
         collector_kwargs={"auto_register_policy_transforms": False},
     )
-    collector.set_seed(seed)
+    collector.set_seed(seed)  # one seed after the other, as MultiSyncCollector's workers
+    collector.map_fn("reset")  # the envs were reset when built, all with the same seed: again under their own
     return collector
 
 
