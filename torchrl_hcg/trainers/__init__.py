@@ -1,8 +1,12 @@
 from torchrl_hcg.trainers.builder import REPLAY_KINDS, build_trainer, register_replay_kind, validate_config
 from torchrl_hcg.trainers.config import RecipeConfig, merge_config, register_configs
 from torchrl_hcg.trainers.ddpg import Counters, GoalDDPGTrainer, LoopConfig, resume_seed, split_episodes
+from torchrl_hcg.trainers.overlap import COLLECTIONS, COLLECTOR_BACKENDS, BackgroundCollection
 
 __all__ = [
+    "BackgroundCollection",
+    "COLLECTIONS",
+    "COLLECTOR_BACKENDS",
     "Counters",
     "GoalDDPGTrainer",
     "LoopConfig",
