@@ -129,6 +129,16 @@ def test_ray_backend_refuses_a_gpu_learner(monkeypatch):
         validate_config(cfg)
 
 
+def test_a_resume_may_change_the_collection_but_not_the_workers():
+    from torchrl_hcg.trainers.run import check_resume_overrides
+
+    saved = validate_config(_cfg("sync"))
+    cli = check_resume_overrides(saved, ["env.collection=overlap", "env.backend=ray", "env.ray_address=auto"])
+    assert (cli.env.collection, cli.env.backend, cli.env.ray_address) == ("overlap", "ray", "auto")
+    with pytest.raises(ValueError, match=r"env\.num_workers: 2 \(the run has 1\)"):
+        check_resume_overrides(saved, ["env.num_workers=2"])
+
+
 def test_overlap_needs_a_collector_of_its_own():
     trainer = build_trainer(_cfg("sync", epochs=1, cycles_per_epoch=1, updates_per_cycle=1))
     with pytest.raises(ValueError, match="collection='overlap' needs a collector whose envs run in other processes"):

@@ -109,7 +109,7 @@ class EnvConfig:
     kwargs: dict[str, Any] = _f(factory=dict)  # passed to make_goal_env (gym.make kwargs, or PointMassGoalEnv options)
     # sync: collect a cycle's episodes, then train on them (exact, the default) | overlap: collect the next
     # cycle's episodes in the collector's processes while the learner trains on this one's (network weights
-    # one cycle behind; not bit-exact on resume); torchrl_hcg/trainers/overlap.py, README.md
+    # one cycle behind; a resume loses and duplicates nothing but is not promised bit-exact); overlap.py, README.md
     collection: str = _f("sync", choices=COLLECTIONS)
     # local: env workers on this machine | ray: TorchRL's RayCollector, env.num_workers Ray actors (needs the
     # distributed extra, device=cpu)

@@ -50,7 +50,14 @@ RESUME_SAFE_FIELDS = (
     # machine without one with device=cpu); the numbers after the resume then differ from an
     # uninterrupted run's by the devices' rounding
     "device",
+    # how the episodes are gathered, not which: a run may continue overlapped, or on a Ray cluster
+    # (the training envs are rewound when the collector has the saved one's layout, else reseeded)
+    "env.collection",
+    "env.backend",
+    "env.ray_address",
 )
+#: :func:`load_run`'s default overrides: one in-process collector worker, no Ray
+INSPECT_OVERRIDES = ("env.num_workers=1", "env.collection=sync", "env.backend=local", "env.ray_address=null")
 #: command-line keys that select the run rather than configure it
 _RUN_SELECTORS = ("resume", "overwrite")
 #: files a run writes in its folder; ``overwrite=true`` removes them before the new run starts
@@ -397,7 +404,7 @@ def train_from_config(
 
 def load_run(
     run_dir: str | Path,
-    overrides: Sequence[str] = ("env.num_workers=1",),
+    overrides: Sequence[str] = INSPECT_OVERRIDES,
     *,
     rebuild_index: bool = True,
 ) -> GoalDDPGTrainer:
@@ -405,8 +412,8 @@ def load_run(
     evaluate or inspect (its actor, critic, buffer, sampler and counters).
 
     The run's saved ``config.yaml`` is used with ``overrides`` (``key=value``) on top: by
-    default one collector worker, since inspecting a run does not need the workers it
-    trained with. Nothing is logged or checkpointed to ``run_dir``, and nothing in it is
+    default one in-process collector worker (``sync``, no Ray), since inspecting a run does not
+    need the workers it trained with. Nothing is logged or checkpointed to ``run_dir``, and nothing in it is
     unpickled: a run folder received from someone else can be opened (its checkpoint is
     read as JSON, memmaps and ``weights_only`` tensors, its manifest checked). With
     ``rebuild_index``, hooks that hold derived data (the HCG neighbour index) rebuild it
