@@ -476,6 +476,20 @@ class GoalDDPGTrainer:
 
         Raises:
             RuntimeError: with ``collection="sync"``, or a batch is already in flight.
+
+        Examples:
+            >>> from torchrl_hcg.trainers import build_trainer
+            >>> trainer = build_trainer({"env": {"name": "PointMassGoal-v0", "collection": "overlap"},
+            ...     "replay": {"size": 2000}, "model": {"hidden": [16]},
+            ...     "trainer": {"updates_per_cycle": 2, "batch_size": 16, "test_episodes": 1}})
+            >>> trainer.collect().shape  # nothing in flight: collected now
+            torch.Size([2, 25])
+            >>> trainer.collect_ahead()  # the worker collects the next episodes ...
+            >>> sorted(trainer.update())[:2]  # ... while this process trains
+            ['action_l2', 'actor_q']
+            >>> trainer.collect().shape, trainer.counters.episodes  # waits for them
+            (torch.Size([2, 25]), 4)
+            >>> trainer.collector.shutdown()
         """
         if self.collection != "overlap":
             raise RuntimeError("collect_ahead() needs collection='overlap'.")
