@@ -42,3 +42,20 @@ def l2_reward(threshold: float = 0.5):
         return -((ag - dg).norm(dim=-1, keepdim=True) > threshold).float()
 
     return reward
+
+
+def poison_second_collect(monkeypatch) -> None:
+    """Makes the trainer's second collected batch all-NaN observations (``split_episodes``
+    wrapped), to check that NaN is caught before anything stores it."""
+    import torchrl_hcg.trainers.ddpg as ddpg_mod
+
+    split, calls = ddpg_mod.split_episodes, {"n": 0}
+
+    def poisoned(batch, horizon):
+        eps = split(batch, horizon)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            eps.set("observation", torch.full_like(eps.get("observation"), float("nan")))
+        return eps
+
+    monkeypatch.setattr(ddpg_mod, "split_episodes", poisoned)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import poison_second_collect
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
@@ -539,17 +540,7 @@ def test_nan_observations_never_reach_the_buffer_or_the_normaliser(tmp_path, mon
                              "model": {"hidden": [16]},
                              "trainer": {"epochs": 1, "cycles_per_epoch": 2, "updates_per_cycle": 1, "batch_size": 16,
                                          "test_episodes": 1}})
-    split = ddpg_mod.split_episodes
-    calls = {"n": 0}
-
-    def poisoned(batch, horizon):
-        eps = split(batch, horizon)
-        calls["n"] += 1
-        if calls["n"] == 2:
-            eps.set("observation", torch.full_like(eps.get("observation"), float("nan")))
-        return eps
-
-    monkeypatch.setattr(ddpg_mod, "split_episodes", poisoned)
+    poison_second_collect(monkeypatch)
     try:
         trainer.collect()
         stored = len(trainer.replay_buffer)

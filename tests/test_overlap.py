@@ -2,9 +2,9 @@
 and the Ray collectors (env.backend=ray)"""
 import pytest
 import torch
+from helpers import poison_second_collect
 from tensordict.nn import TensorDictModule
 
-import torchrl_hcg.trainers.ddpg as ddpg_mod
 from torchrl_hcg.envs import make_goal_env
 from torchrl_hcg.trainers import GoalDDPGTrainer, build_trainer, validate_config
 from torchrl_hcg.trainers.builder import make_collector
@@ -217,16 +217,7 @@ def test_overlap_collects_with_the_weights_one_cycle_behind(collection):
 
 def test_overlap_checks_the_collected_episodes_for_nan(monkeypatch):
     trainer = build_trainer(_cfg(epochs=1, cycles_per_epoch=3, updates_per_cycle=1))
-    split, calls = ddpg_mod.split_episodes, {"n": 0}
-
-    def poisoned(batch, horizon):
-        eps = split(batch, horizon)
-        calls["n"] += 1
-        if calls["n"] == 2:
-            eps.set("observation", torch.full_like(eps.get("observation"), float("nan")))
-        return eps
-
-    monkeypatch.setattr(ddpg_mod, "split_episodes", poisoned)
+    poison_second_collect(monkeypatch)
     try:
         with pytest.raises(NonFiniteError, match=r"Non-finite collected observation"):
             trainer.train()
