@@ -140,3 +140,21 @@ def test_trainer_with_envs_per_worker_collects_aligned_episodes():
 def test_validate_envs_per_worker(env, match):
     with pytest.raises(ValueError, match=match):
         validate_config(_cfg(**env))
+
+
+@pytest.mark.parametrize(("collection", "expected"), [("sync", 2), ("overlap", 1)])
+def test_learner_keeps_its_threads_beside_synchronous_workers(collection, expected):
+    """MultiSyncCollector lowers this process to max(1, threads - workers); in the synchronous
+    loop the workers wait while the learner trains, so build_trainer keeps cfg.threads there
+    (scale=paper: threads 2 beside 2 workers trained on one thread before)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    cfg = _cfg(num_workers=2, collection=collection)
+    cfg["threads"] = 2
+    trainer = build_trainer(cfg)
+    try:
+        trainer.collect()
+        assert torch.get_num_threads() == expected
+    finally:
+        trainer.collector.shutdown()
+        torch.set_num_threads(before)

@@ -240,6 +240,7 @@ def make_collector(
     collection: str = "sync",
     backend: str = "local",
     ray_address: str | None = None,
+    learner_threads: int | None = None,
 ):
     """A TorchRL collector: in-process for one worker, ``MultiSyncCollector`` for several.
 
@@ -262,6 +263,12 @@ def make_collector(
     each actor holds its own copy of the policy, sent new weights the same way. To keep the
     learner's module the weights are sent from, wrap ``policy`` first
     (``_DirectPolicy(policy)``, ``direct_policy=False``), as :func:`build_trainer` does.
+
+    ``learner_threads`` is the torch thread count this process keeps beside synchronous
+    worker processes. Left ``None``, TorchRL's ``MultiSyncCollector`` lowers it to
+    ``max(1, threads - workers)``, which suits workers that run *while* the learner trains
+    (``collection="overlap"``); in the synchronous loop the workers wait while the learner
+    trains, so :func:`build_trainer` passes ``cfg.threads`` and the learner keeps its cores.
 
     Examples:
         >>> from tensordict.nn import TensorDictModule
@@ -296,7 +303,7 @@ def make_collector(
     else:
         collector = MultiSyncCollector(
             [env_fn] * num_workers, policy, frames_per_batch=frames_per_batch, total_frames=-1, cat_results="stack",
-            auto_register_policy_transforms=False, **devices,
+            auto_register_policy_transforms=False, num_threads=learner_threads, **devices,
         )
     collector.set_seed(seed)
     return collector
@@ -449,6 +456,7 @@ def build_trainer(
     collector = make_collector(
         collector_env_fn, collector_policy, loop.episodes_per_cycle * T, workers, seed, device=device,
         direct_policy=False, collection=collection, backend=backend, ray_address=cfg.env.ray_address,
+        learner_threads=int(cfg.threads) if collection == "sync" else None,  # the workers wait while it trains
     )
     own_copy = collection == "overlap" or backend == "ray"  # the collector's policy is a copy: weights are sent
     logger.info("collection=%s on %s collectors (%d workers)", collection, backend, workers)
