@@ -172,3 +172,12 @@ def test_tied_eps2_needs_a_lipschitz_span():
     with pytest.raises(ValueError, match=r"hcg\.eps2=null ties eps2 to 1/\(L\*eps1\), undefined for hcg\.lipschitz=0"):
         validate_config(_cfg(replay__kind="hcg", hcg__lipschitz=0.0))
     validate_config(_cfg(replay__kind="hcg", hcg__lipschitz=0.0, hcg__eps2=1.0))  # a number: as given
+
+
+@pytest.mark.parametrize("kind, hint", [("hcg", "hcg.candidate_pool=pool"), ("ebp", ""), ("cher", "")])
+def test_actual_goals_are_refused_outside_her(kind, hint):
+    cfg = _cfg(replay__kind=kind, replay__actual_fraction=0.5, env__name="FetchPush-v4")
+    with pytest.raises(ValueError, match=r"replay\.actual_fraction=0\.5 applies to replay\.kind=her only; "
+                                         rf"replay\.kind='{kind}' allows 0") as info:
+        validate_config(cfg)
+    assert hint in str(info.value)

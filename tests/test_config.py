@@ -38,9 +38,13 @@ def test_recipe_yaml_adds_nothing_to_the_schema():
     ("paper", {"env.num_workers": 2, "threads": 2, "replay.size": 2_000_000, "trainer.epochs": 10,
                "trainer.episodes_per_cycle": 40, "trainer.batch_size": 5120, "trainer.test_episodes": 200,
                "trainer.eval_envs": 20, "trainer.eval_seed": 1_000_000}),
+    ("preset=fast", {"model.layer_norm": True, "replay.kind": "her", "replay.actual_fraction": 0.5,
+                     "trainer.epochs": 60, "trainer.updates_per_cycle": 50, "trainer.batch_size": 1024,
+                     "trainer.test_episodes": 100, "trainer.eval_envs": 10, "trainer.eval_seed": 1_000_000,
+                     "explore.noise_eps": 0.1, "explore.random_eps": 0.1}),
 ])
 def test_scale_presets_change_only_their_fields(scale, changed):
-    cfg = _compose([f"scale={scale}"])
+    cfg = _compose([scale if "=" in scale else f"scale={scale}"])  # a scale, or another group's option
     base = OmegaConf.structured(RecipeConfig)
     for key, value in changed.items():
         assert OmegaConf.select(cfg, key) == value, key
@@ -109,3 +113,24 @@ def test_committed_runs_configs_merge_into_the_schema():
     assert paths, "no committed run configs found"
     for path in paths:
         merge_config(OmegaConf.load(path))
+
+
+def test_fast_preset_builds_her_with_actual_goals_and_layer_norm():
+    """preset=fast reaches the parts: the sampler draws actual goals, both networks carry
+    LayerNorm, and a cycle of its update schedule runs (sizes shrunk for the test)."""
+    import torch
+
+    from torchrl_hcg.trainers import build_trainer
+
+    cfg = _compose(["preset=fast", "env.name=FetchPush-v4", "trainer.batch_size=64", "trainer.updates_per_cycle=2",
+                    "model.hidden=[32]", "replay.size=5000", "trainer.test_episodes=10", "trainer.checkpoint_every=0"])
+    trainer = build_trainer(cfg)
+    try:
+        assert trainer.replay_buffer.sampler.actual_fraction == 0.5
+        for net in (trainer.policy, trainer.loss.value_network):  # the actor and the critic
+            assert any(isinstance(m, torch.nn.LayerNorm) for m in net.modules()), net
+        trainer.collect()
+        metrics = trainer.update()
+        assert all(torch.isfinite(torch.as_tensor(v)) for v in metrics.values())
+    finally:
+        trainer.collector.shutdown()

@@ -199,3 +199,80 @@ def test_large_fetch_sized_buffer_samples_without_copy():
     b = rb.sample(256)
     assert rb.storage._storage["observation"].data_ptr() == before
     assert b["observation"].data_ptr() != before
+
+
+def _coded_with_goals(ids):
+    """coded_episodes whose desired goal is (1000 + episode id, 500 + t): an actual goal is told
+    from a future achieved goal (episode id, t' + 1) and its source transition read off it."""
+    eps = coded_episodes(ids, T)
+    goal = eps["desired_goal"]
+    goal[..., 0] = 1000 + torch.as_tensor(ids, dtype=torch.float32)[:, None]
+    goal[..., 1] = 500 + torch.arange(T, dtype=torch.float32)
+    eps["next", "desired_goal"] = goal.clone()
+    return eps
+
+
+def test_actual_fraction_zero_draws_exactly_plain_her():
+    plain, _ = _buffer(seed=3)
+    with_zero = make_episode_buffer(capacity=8 * T, horizon=T, sampler=HERSampler("future", 4, actual_fraction=0.0),
+                                    batch_size=4096, generator=torch.Generator().manual_seed(3))
+    for rb in (plain, with_zero):
+        rb.extend(_coded_with_goals(range(5)))
+    for _ in range(3):
+        a, b = plain.sample(), with_zero.sample()
+        assert torch.equal(a["her_goal"], b["her_goal"]) and torch.equal(a["her_mask"], b["her_mask"])
+        assert torch.equal(a["observation"], b["observation"])
+
+
+@pytest.mark.parametrize("fraction", [0.5, 1.0])
+def test_actual_goals_are_stored_desired_goals_in_their_share(fraction):
+    """futureactual: a share `fraction` of the hindsight goals is the desired goal of a stored
+    transition (any episode, any step, uniformly), the rest the usual future goals."""
+    sampler = HERSampler("future", replay_k=4, actual_fraction=fraction)
+    rb = make_episode_buffer(capacity=8 * T, horizon=T, sampler=sampler, batch_size=8192,
+                             generator=torch.Generator().manual_seed(0))
+    rb.extend(_coded_with_goals(range(5)))
+    b = rb.sample()
+    goal, ep_id, t = b["her_goal"], b["observation"][:, 0], b["observation"][:, 1].long()
+    actual = goal[:, 0] >= 1000
+    # an actual goal is one of the stored desired goals (episode 0-4, step 0..T-1)
+    src_ep, src_t = goal[actual, 0] - 1000, goal[actual, 1] - 500
+    assert bool(((src_ep >= 0) & (src_ep <= 4)).all()) and bool(((src_t >= 0) & (src_t <= T - 1)).all())
+    # the others are future goals of the transition's own episode
+    assert torch.equal(goal[~actual, 0], ep_id[~actual])
+    assert bool((goal[~actual, 1].long() >= t[~actual] + 1).all())
+    n, share = goal.shape[0], actual.float().mean().item()
+    sd = (fraction * (1 - fraction) / n) ** 0.5
+    assert abs(share - fraction) <= 5 * sd + 1e-9  # binomial, 5 standard deviations
+    if fraction < 1:
+        # source transitions uniform over the 5 stored episodes (chi-square-free bound: each 0.2 +- 0.03)
+        freq = torch.bincount(src_ep.long(), minlength=5).float() / src_ep.numel()
+        assert torch.allclose(freq, torch.full((5,), 0.2), atol=0.03)
+    # the relabelled share is still replay_k's: the mask does not depend on the goal source
+    assert abs(b["her_mask"].float().mean().item() - 0.8) < 0.03
+
+
+def test_actual_goals_relabel_with_their_reward_and_feed_the_normaliser():
+    sampler = HERSampler("future", replay_k=4, actual_fraction=1.0)
+    reward = l2_reward(0.5)
+    rb = make_episode_buffer(capacity=8 * T, horizon=T, sampler=sampler, batch_size=512,
+                             transform=HERRelabel(reward, sampler=sampler), generator=torch.Generator().manual_seed(1))
+    rb.extend(_coded_with_goals(range(4)))
+    b = rb.sample()
+    m = b["her_mask"]
+    assert bool((b["desired_goal"][m, 0] >= 1000).all())  # relabelled rows carry actual goals
+    assert torch.equal(b["next", "reward"], reward(b["next", "achieved_goal"], b["desired_goal"]))
+    sampler._rng = torch.Generator().manual_seed(0)
+    out = sampler.relabel_episodes(_coded_with_goals([7, 8]), 1000)
+    from_other = out["desired_goal"][:, 0] != out["observation"][:, 0] + 1000  # the other episode's goal
+    assert bool(torch.isin(out["desired_goal"][:, 0], torch.tensor([1007.0, 1008.0])).all())
+    assert from_other.any()  # goals of the other episode reach the normaliser's statistics
+
+
+def test_actual_fraction_checked_and_kept_in_state():
+    with pytest.raises(ValueError, match=r"actual_fraction must be in \[0, 1\], got 1.5"):
+        HERSampler("future", actual_fraction=1.5)
+    state = HERSampler("future", actual_fraction=0.5).state_dict()
+    assert state["actual_fraction"] == 0.5
+    with pytest.raises(ValueError, match="actual_fraction 0.5, this sampler uses 0.0"):
+        HERSampler("future").load_state_dict(state)

@@ -43,3 +43,25 @@ def test_actor_and_critic_share_one_normaliser():
 def test_bad_goal_input():
     with pytest.raises(ValueError, match="goal_input must be one of"):
         GoalNormalizer(4, 2, goal_input="relatve")
+
+
+def test_layer_norm_after_each_hidden_linear_same_linear_weights():
+    """model.layer_norm: Linear -> LayerNorm -> ReLU in every hidden layer of both networks; the
+    Linear layers draw the same initial weights as without it, and each hidden activation is
+    normalised (zero mean, unit variance per row before the LayerNorm's affine, which starts at 1, 0)."""
+    torch.manual_seed(3)
+    plain = make_goal_actor_critic(4, 2, 3, hidden=(16, 8))
+    torch.manual_seed(3)
+    normed = make_goal_actor_critic(4, 2, 3, hidden=(16, 8), layer_norm=True)
+    for p_mod, n_mod in zip(plain[:2], normed[:2]):
+        p_lin = [m for m in p_mod.module.mlp if isinstance(m, torch.nn.Linear)]
+        n_lin = [m for m in n_mod.module.mlp if isinstance(m, torch.nn.Linear)]
+        assert all(torch.equal(a.weight, b.weight) for a, b in zip(p_lin, n_lin))
+        kinds = [type(m).__name__ for m in n_mod.module.mlp]
+        assert kinds == ["Linear", "LayerNorm", "ReLU", "Linear", "LayerNorm", "ReLU", "Linear"]
+        assert not any(isinstance(m, torch.nn.LayerNorm) for m in p_mod.module.mlp)
+    actor = normed[0].module
+    x = actor.normalizer.features(*(_td()[k] for k in ("observation", "desired_goal", "achieved_goal")))
+    h = actor.mlp[1](actor.mlp[0](x))
+    assert torch.allclose(h.mean(-1), torch.zeros(6), atol=1e-5)
+    assert torch.allclose(h.var(-1, unbiased=False), torch.ones(6), atol=1e-3)

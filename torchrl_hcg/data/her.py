@@ -81,6 +81,12 @@ class HERSampler(Sampler):
     * ``"episode"``: any post-step achieved goal of the same episode,
     * ``"random"``: any post-step achieved goal of any stored episode.
 
+    With ``actual_fraction`` > 0, that share of the hindsight goals is instead the *desired*
+    goal of a uniformly drawn stored transition (an "actual" goal, mrl's ``futureactual``
+    relabelling: ``replay_k=4, actual_fraction=0.5`` is its ``futureactual_2_2``, 0.4 future,
+    0.4 actual and 0.2 original goals); 0 (default) draws nothing extra, so the batches are
+    those of plain HER bit for bit.
+
     The goals and the relabelling mask are returned in the sampler's ``info`` (so a
     stock :class:`~torchrl.data.TensorDictReplayBuffer` writes them into the batch as
     ``goal_key``/``mask_key``) and are also kept as :attr:`last_draw` for the
@@ -98,6 +104,8 @@ class HERSampler(Sampler):
         strategy: one of ``"future"``, ``"final"``, ``"episode"``, ``"random"``.
         replay_k: ratio of relabelled to original goals; the relabel probability is
             ``1 - 1/(1 + replay_k)`` (0.8 for the baselines value 4).
+        actual_fraction: share of the hindsight goals replaced by stored desired goals
+            (in ``[0, 1]``; see above).
 
     Keyword Args:
         achieved_goal_key: the post-step achieved goal stored per transition.
@@ -132,13 +140,17 @@ class HERSampler(Sampler):
         goal_key: str = "her_goal",
         mask_key: str = "her_mask",
         generator: torch.Generator | None = None,
+        actual_fraction: float = 0.0,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"HER strategy must be one of {STRATEGIES}, got {strategy!r}.")
         if replay_k < 0:
             raise ValueError(f"replay_k must be >= 0, got {replay_k}.")
+        if not 0.0 <= actual_fraction <= 1.0:
+            raise ValueError(f"actual_fraction must be in [0, 1], got {actual_fraction}.")
         self.strategy = strategy
         self.replay_k = float(replay_k)
+        self.actual_fraction = float(actual_fraction)
         self.relabel_prob = 1.0 - 1.0 / (1.0 + self.replay_k)
         self.achieved_goal_key = achieved_goal_key
         self.desired_goal_key = desired_goal_key
@@ -215,7 +227,19 @@ class HERSampler(Sampler):
     ) -> torch.Tensor:
         """Hindsight goals for transitions ``(ep, t)`` read from ``storage``."""
         gep, gt = self.draw_goal_times(ep, t, num_episodes, horizon)
-        return read_storage(storage, self.achieved_goal_key, (gep, gt))
+        goals = read_storage(storage, self.achieved_goal_key, (gep, gt))
+        if self.actual_fraction > 0:
+            pick, aep, at = self.draw_actual(ep.shape[0], num_episodes, horizon)
+            actual = read_storage(storage, self.desired_goal_key, (aep, at))
+            goals = torch.where(pick.to(goals.device).unsqueeze(-1), actual, goals)
+        return goals
+
+    def draw_actual(self, n: int, num_episodes: int, horizon: int) -> tuple[torch.Tensor, ...]:
+        """Which of ``n`` hindsight goals become actual goals (a mask, ``actual_fraction`` of
+        them in expectation) and the uniformly drawn transitions ``(episode, t)`` they are
+        read from (one per goal, drawn for all ``n`` so the draws do not depend on the mask)."""
+        pick = torch.rand(n, generator=self._generator()) < self.actual_fraction
+        return pick, self._randint(num_episodes, n), self._randint(horizon, n)
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[tuple[torch.Tensor, torch.Tensor], dict]:
         num_episodes, horizon = _episode_shape(storage)
@@ -242,6 +266,10 @@ class HERSampler(Sampler):
         mask = self.draw_mask(num_samples)
         out = episodes[ep, t]
         goals = episodes.get(self.achieved_goal_key)[gep, gt]
+        if self.actual_fraction > 0:
+            pick, aep, at = self.draw_actual(num_samples, n, horizon)
+            actual = episodes.get(self.desired_goal_key)[aep, at]
+            goals = torch.where(pick.to(goals.device).unsqueeze(-1), actual, goals)
         mask = mask.to(goals.device)
         out.set(self.desired_goal_key, torch.where(mask.unsqueeze(-1), goals, out.get(self.desired_goal_key)))
         return out
@@ -251,12 +279,17 @@ class HERSampler(Sampler):
         self._draws = threading.local()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"strategy": self.strategy, "replay_k": self.replay_k}
+        return {"strategy": self.strategy, "replay_k": self.replay_k, "actual_fraction": self.actual_fraction}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         if state_dict.get("strategy", self.strategy) != self.strategy:
             raise ValueError(
                 f"Sampler state is for strategy {state_dict['strategy']!r}, this sampler uses {self.strategy!r}."
+            )
+        if float(state_dict.get("actual_fraction", 0.0)) != self.actual_fraction:
+            raise ValueError(
+                f"Sampler state is for actual_fraction {state_dict.get('actual_fraction', 0.0)!r}, this sampler "
+                f"uses {self.actual_fraction!r}."
             )
 
     def dumps(self, path: str | Path) -> None:

@@ -64,6 +64,17 @@ class GoalNormalizer(nn.Module):
         return torch.cat(parts, -1)
 
 
+def _mlp(in_features: int, out_features: int, hidden: Sequence[int], layer_norm: bool) -> MLP:
+    """TorchRL's MLP with ReLU; ``layer_norm`` adds a LayerNorm after each hidden Linear
+    (Linear -> LayerNorm -> ReLU, as mrl's Fetch networks). LayerNorm has no random
+    initialisation, so the Linear layers draw the same weights either way."""
+    norm = {}
+    if layer_norm:
+        norm = dict(norm_class=nn.LayerNorm, norm_kwargs=[{"normalized_shape": int(h)} for h in hidden])
+    return MLP(in_features=in_features, out_features=out_features, num_cells=list(hidden),
+               activation_class=nn.ReLU, **norm)
+
+
 class GoalActorNet(nn.Module):
     """Deterministic policy π(s, g) = max_action · tanh(MLP(normalised features))."""
 
@@ -73,16 +84,12 @@ class GoalActorNet(nn.Module):
         action_dim: int,
         hidden: Sequence[int] = (256, 256, 256),
         max_action: float = 1.0,
+        layer_norm: bool = False,
     ) -> None:
         super().__init__()
         self.normalizer = normalizer
         self.max_action = max_action
-        self.mlp = MLP(
-            in_features=normalizer.feature_dim,
-            out_features=action_dim,
-            num_cells=list(hidden),
-            activation_class=nn.ReLU,
-        )
+        self.mlp = _mlp(normalizer.feature_dim, action_dim, hidden, layer_norm)
 
     def forward(
         self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor
@@ -100,16 +107,12 @@ class GoalCriticNet(nn.Module):
         action_dim: int,
         hidden: Sequence[int] = (256, 256, 256),
         max_action: float = 1.0,
+        layer_norm: bool = False,
     ) -> None:
         super().__init__()
         self.normalizer = normalizer
         self.max_action = max_action
-        self.mlp = MLP(
-            in_features=normalizer.feature_dim + action_dim,
-            out_features=1,
-            num_cells=list(hidden),
-            activation_class=nn.ReLU,
-        )
+        self.mlp = _mlp(normalizer.feature_dim + action_dim, 1, hidden, layer_norm)
 
     def forward(
         self, observation: torch.Tensor, desired_goal: torch.Tensor, achieved_goal: torch.Tensor, action: torch.Tensor
@@ -132,8 +135,10 @@ def make_goal_actor_critic(
     norm_eps: float = 0.01,
     norm_clip: float = 5.0,
     clip_obs: float = 200.0,
+    layer_norm: bool = False,
 ) -> tuple[TensorDictModule, TensorDictModule, GoalNormalizer]:
     """Builds the baselines HER actor and critic (3×256 ReLU MLPs) with one shared normaliser.
+    ``layer_norm`` puts a LayerNorm after each hidden Linear of both (mrl's networks).
 
     Returns ``(actor, critic, normalizer)``: ``actor`` reads ``observation``,
     ``desired_goal``, ``achieved_goal`` and writes ``action``; ``critic`` also reads
@@ -150,10 +155,11 @@ def make_goal_actor_critic(
     """
     normalizer = GoalNormalizer(obs_dim, goal_dim, goal_input, eps=norm_eps, clip_range=norm_clip, clip_input=clip_obs)
     actor = TensorDictModule(
-        GoalActorNet(normalizer, action_dim, hidden, max_action), in_keys=list(GOAL_KEYS), out_keys=["action"]
+        GoalActorNet(normalizer, action_dim, hidden, max_action, layer_norm), in_keys=list(GOAL_KEYS),
+        out_keys=["action"],
     )
     critic = TensorDictModule(
-        GoalCriticNet(normalizer, action_dim, hidden, max_action),
+        GoalCriticNet(normalizer, action_dim, hidden, max_action, layer_norm),
         in_keys=[*GOAL_KEYS, "action"],
         out_keys=["state_action_value"],
     )

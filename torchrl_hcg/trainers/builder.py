@@ -97,6 +97,12 @@ def validate_config(cfg: Any) -> DictConfig:
             f"Config field trainer.test_episodes={t.test_episodes} must be a multiple of "
             f"trainer.eval_envs={t.eval_envs}."
         )
+    if cfg.replay.actual_fraction and kind != "her":
+        hint = " (HCG's candidate pool with stored goals is hcg.candidate_pool=pool)" if kind == "hcg" else ""
+        raise ValueError(
+            f"Config field replay.actual_fraction={cfg.replay.actual_fraction} applies to replay.kind=her only; "
+            f"replay.kind={kind!r} allows 0{hint}."
+        )
     workers, per_worker, per_cycle = cfg.env.num_workers, cfg.env.envs_per_worker, t.episodes_per_cycle
     if per_cycle % workers:
         raise ValueError(
@@ -388,6 +394,7 @@ def build_trainer(
         norm_eps=cfg.model.norm_eps,
         norm_clip=cfg.model.norm_clip,
         clip_obs=cfg.model.clip_obs,
+        layer_norm=bool(cfg.model.layer_norm),
     )
     actor.to(device)  # the critic shares the normaliser; the loss copies the parameters where they are
     critic.to(device)
@@ -520,6 +527,7 @@ def _her(cfg: Any, ctx: dict) -> dict:
     sampler = HERSampler(
         strategy=cfg.replay.strategy,
         replay_k=float(cfg.replay.replay_k),
+        actual_fraction=float(cfg.replay.actual_fraction),
     )
     return _her_parts(cfg, ctx, sampler)
 

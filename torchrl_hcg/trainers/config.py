@@ -124,6 +124,9 @@ class ReplayConfig:
     kind: str = "hcg"  # hcg | her | ebp | cher, or a kind added with register_replay_kind (everything else equal)
     strategy: str = _f("future", choices=STRATEGIES)
     replay_k: float = _f(4.0, ge=0)  # relabel probability 1 - 1/(1+k) = 0.8; 1: the paper's 1:1
+    # share of the hindsight goals that are stored desired goals of random transitions instead ("actual"
+    # goals, mrl's futureactual: replay_k 4 with 0.5 is its futureactual_2_2); replay.kind=her only
+    actual_fraction: float = _f(0.0, ge=0, le=1)
     size: int = _f(1_000_000, ge=1)  # transitions (rounded down to whole episodes)
     storage: str = _f("tensor", choices=("tensor", "memmap"))  # tensor (RAM) | memmap (files in the run folder)
 
@@ -135,6 +138,7 @@ class ModelConfig:
     norm_eps: float = _f(0.01, gt=0)
     norm_clip: float = _f(5.0, gt=0)
     clip_obs: float = _f(200.0, gt=0)
+    layer_norm: bool = False  # LayerNorm after each hidden layer's Linear, before its ReLU (mrl's Fetch networks)
 
 
 @dataclass

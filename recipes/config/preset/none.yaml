@@ -1,0 +1,2 @@
+# @package _global_
+# No preset: the schema's defaults (baselines HER) and the scale group decide everything.
