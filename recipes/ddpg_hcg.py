@@ -15,6 +15,7 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from torchrl_hcg.trainers.run import train_from_config  # importing the trainers registers the config schema
+from torchrl_hcg.utils.signals import exit_on_termination
 
 
 @hydra.main(config_path="config", config_name="ddpg_hcg", version_base=None)
@@ -39,8 +40,9 @@ def main(cfg: DictConfig) -> dict:
         state["success"] = metrics["eval/success_rate"]
 
     try:
-        history = train_from_config(cfg, cli_overrides=list(HydraConfig.get().overrides.task),
-                                    on_start=on_start, on_cycle=on_cycle, on_epoch=on_epoch)
+        with exit_on_termination():  # kill/SIGTERM: shut the env workers down, keep the last checkpoint
+            history = train_from_config(cfg, cli_overrides=list(HydraConfig.get().overrides.task),
+                                        on_start=on_start, on_cycle=on_cycle, on_epoch=on_epoch)
     finally:
         if state["bar"] is not None:
             state["bar"].close()

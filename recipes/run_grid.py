@@ -24,6 +24,7 @@ from pathlib import Path
 
 from torchrl_hcg.utils.grid import ORDERS, applies_to, export_runs, grid_status, parse_vary, plan_grid, run_grid
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
+from torchrl_hcg.utils.signals import exit_on_termination
 
 RECIPE = Path(__file__).resolve().parent / "ddpg_hcg.py"
 
@@ -64,7 +65,8 @@ def main(argv=None) -> int:
         return 0
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))
-    result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs)
+    with exit_on_termination():  # kill/SIGTERM stops the running runs too (each keeps its last checkpoint)
+        result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs)
     logging.info("grid: %d done, %d skipped (already finished), %d failed",
                  len(result["ok"]), len(result["skipped"]), len(result["failed"]))
     if not args.no_plot:

@@ -8,6 +8,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -292,12 +293,19 @@ def run_grid(
     jobs: int = 1,
     on_event: Callable[[str, GridRun], None] | None = None,
     env: dict | None = None,
+    stop_timeout: float = 120.0,
 ) -> dict[str, list[GridRun]]:
     """Runs every unfinished run (``jobs`` at a time), resuming interrupted ones.
 
     A run is finished when its folder holds ``DONE.json`` (written after the recipe exits
     with status 0); finished runs are skipped, so a partly finished grid picks up where it
     stopped. Each run's stdout/stderr go to ``run_dir/grid.log``. Returns the runs by outcome.
+
+    If the grid is stopped (an exception in the calling thread: ``KeyboardInterrupt``, or the
+    ``SystemExit`` that :func:`~torchrl_hcg.utils.signals.exit_on_termination` makes of a
+    SIGTERM), every running run is sent SIGTERM (killed after ``stop_timeout`` seconds), no
+    other run starts, and the exception goes on; a stopped run resumes from its last
+    checkpoint when the grid is started again.
     """
     todo = [r for r in runs if not r.done]
     result: dict[str, list[GridRun]] = {"skipped": [r for r in runs if r.done], "ok": [], "failed": []}
@@ -312,13 +320,26 @@ def run_grid(
     for r in result["skipped"]:
         event("skip", r)
 
+    live: set[subprocess.Popen] = set()  # the runs' processes, stopped with the grid
+    live_lock = threading.Lock()
+    stopping = threading.Event()
+
     def one(run: GridRun) -> tuple[str, GridRun]:
         run.run_dir.mkdir(parents=True, exist_ok=True)
         cmd = run_command(run, recipe, overrides)
         event("resume" if run.resumable else "start", run)
         t0 = time.time()
         with open(run.run_dir / "grid.log", "a") as log:
-            rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            with live_lock:
+                if stopping.is_set():
+                    return "failed", run
+                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+                live.add(proc)
+            try:
+                rc = proc.wait()
+            finally:
+                with live_lock:
+                    live.discard(proc)
         if rc == 0:
             (run.run_dir / DONE).write_text(json.dumps({"command": cmd, "seconds": time.time() - t0}))
             event("done", run)
@@ -326,7 +347,23 @@ def run_grid(
         event(f"failed (exit {rc}, see {run.run_dir / 'grid.log'})", run)
         return "failed", run
 
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
+    try:
         for outcome, run in pool.map(one, todo):
             result[outcome].append(run)
+    except BaseException:  # SystemExit from a SIGTERM (exit_on_termination), KeyboardInterrupt, ...
+        stopping.set()  # no new run starts
+        with live_lock:
+            running = list(live)
+        logger.warning("grid stopping: terminating %d running run(s); each keeps its last checkpoint", len(running))
+        for proc in running:
+            proc.terminate()  # the recipe turns SIGTERM into a clean exit (env workers shut down)
+        for proc in running:
+            try:
+                proc.wait(timeout=stop_timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return result
