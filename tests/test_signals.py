@@ -64,6 +64,24 @@ def _wait_gone(pids, timeout=60.0) -> list[int]:
     return [p for p in pids if _alive(p)]
 
 
+def _sigterm_when(proc: subprocess.Popen, ready: Path, timeout: float, poll: float, before, wait: float):
+    """Waits (up to ``timeout`` s) until ``ready`` exists while ``proc`` runs, calls ``before()``,
+    sends SIGTERM and returns ``(exit code, output, before's result)``; ``proc`` is killed if
+    anything on the way fails."""
+    try:
+        end = time.time() + timeout
+        while time.time() < end and not ready.exists():
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(poll)
+        seen = before()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=wait)
+        return rc, proc.stdout.read(), seen
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from /proc")
 def test_sigterm_stops_the_recipe_and_its_env_workers(tmp_path):
@@ -75,19 +93,10 @@ def test_sigterm_stops_the_recipe_and_its_env_workers(tmp_path):
            "trainer.batch_size=32", "model.hidden=[16]", "replay.size=20000", "logger.backends=[csv]",
            "logger.progress=false", f"logger.run_dir={run_dir}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
-    try:
-        end = time.time() + 300
-        while time.time() < end and not (run_dir / "checkpoint").exists():  # an epoch done: workers running
-            assert proc.poll() is None, proc.stdout.read()
-            time.sleep(0.5)
-        workers = _children(proc.pid)
-        assert len([w for w in workers if _alive(w)]) >= 2, workers  # the env workers (+ a resource tracker)
-        proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(timeout=120)
-        out = proc.stdout.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    # an epoch done: the workers are running
+    rc, out, workers = _sigterm_when(proc, run_dir / "checkpoint", 300, 0.5,
+                                     lambda: [w for w in _children(proc.pid) if _alive(w)], wait=120)
+    assert len(workers) >= 2, workers  # alive before the SIGTERM: the env workers (+ a resource tracker)
     assert rc == 143, out[-3000:]
     assert "SIGTERM received" in out
     assert _wait_gone(workers) == [], "env workers outlived their run"
@@ -129,18 +138,7 @@ def test_sigterm_to_the_grid_terminates_its_running_run_and_starts_no_other(tmp_
     grid = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, cwd=ROOT)
     first = root / "T" / "her" / "seed0"
-    try:
-        end = time.time() + 120
-        while time.time() < end and not (first / "pid").exists():
-            assert grid.poll() is None, grid.stdout.read()
-            time.sleep(0.2)
-        child = int((first / "pid").read_text())
-        grid.send_signal(signal.SIGTERM)
-        rc = grid.wait(timeout=60)
-        out = grid.stdout.read()
-    finally:
-        if grid.poll() is None:
-            grid.kill()
+    rc, out, child = _sigterm_when(grid, first / "pid", 120, 0.2, lambda: int((first / "pid").read_text()), wait=60)
     assert rc == 143, out
     assert (first / "terminated").read_text() == "yes"  # the run got SIGTERM, not left running
     assert _wait_gone([child], timeout=10) == []

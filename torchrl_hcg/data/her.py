@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -228,18 +229,23 @@ class HERSampler(Sampler):
         """Hindsight goals for transitions ``(ep, t)`` read from ``storage``."""
         gep, gt = self.draw_goal_times(ep, t, num_episodes, horizon)
         goals = read_storage(storage, self.achieved_goal_key, (gep, gt))
-        if self.actual_fraction > 0:
-            pick, aep, at = self.draw_actual(ep.shape[0], num_episodes, horizon)
-            actual = read_storage(storage, self.desired_goal_key, (aep, at))
-            goals = torch.where(pick.to(goals.device).unsqueeze(-1), actual, goals)
-        return goals
+        return self.with_actual_goals(
+            goals, lambda index: read_storage(storage, self.desired_goal_key, index), num_episodes, horizon
+        )
 
-    def draw_actual(self, n: int, num_episodes: int, horizon: int) -> tuple[torch.Tensor, ...]:
-        """Which of ``n`` hindsight goals become actual goals (a mask, ``actual_fraction`` of
-        them in expectation) and the uniformly drawn transitions ``(episode, t)`` they are
-        read from (one per goal, drawn for all ``n`` so the draws do not depend on the mask)."""
+    def with_actual_goals(
+        self, goals: torch.Tensor, desired_at: Callable[[tuple[torch.Tensor, torch.Tensor]], torch.Tensor],
+        num_episodes: int, horizon: int,
+    ) -> torch.Tensor:
+        """``goals`` with a share ``actual_fraction`` (in expectation) replaced by the desired
+        goals ``desired_at((episode, t))`` of uniformly drawn transitions (one drawn per goal,
+        so the draws do not depend on which are replaced); unchanged, drawing nothing, at 0."""
+        if self.actual_fraction <= 0:
+            return goals
+        n = goals.shape[0]
         pick = torch.rand(n, generator=self._generator()) < self.actual_fraction
-        return pick, self._randint(num_episodes, n), self._randint(horizon, n)
+        actual = desired_at((self._randint(num_episodes, n), self._randint(horizon, n)))
+        return torch.where(pick.to(goals.device).unsqueeze(-1), actual, goals)
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[tuple[torch.Tensor, torch.Tensor], dict]:
         num_episodes, horizon = _episode_shape(storage)
@@ -266,10 +272,7 @@ class HERSampler(Sampler):
         mask = self.draw_mask(num_samples)
         out = episodes[ep, t]
         goals = episodes.get(self.achieved_goal_key)[gep, gt]
-        if self.actual_fraction > 0:
-            pick, aep, at = self.draw_actual(num_samples, n, horizon)
-            actual = episodes.get(self.desired_goal_key)[aep, at]
-            goals = torch.where(pick.to(goals.device).unsqueeze(-1), actual, goals)
+        goals = self.with_actual_goals(goals, lambda index: episodes.get(self.desired_goal_key)[index], n, horizon)
         mask = mask.to(goals.device)
         out.set(self.desired_goal_key, torch.where(mask.unsqueeze(-1), goals, out.get(self.desired_goal_key)))
         return out
