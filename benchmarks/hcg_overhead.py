@@ -40,17 +40,11 @@ from torchrl_hcg.functional import augmented_distance  # noqa: E402
 from torchrl_hcg.objectives.bounds import lipschitz_bound  # noqa: E402
 from torchrl_hcg.objectives.hcg import NEIGHBOUR_DTYPES  # noqa: E402
 from torchrl_hcg.trainers import build_trainer  # noqa: E402
+from torchrl_hcg.utils.provenance import cpu_info, load_average  # noqa: E402
 
 
 def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
+    return cpu_info()["model"]
 
 
 def _trainer(kind: str, size: int, seed: int, extra: dict, batch: int = 256, optim: dict | None = None):
@@ -67,20 +61,12 @@ def _trainer(kind: str, size: int, seed: int, extra: dict, batch: int = 256, opt
 
 def _isa() -> str:
     """The widest x86 vector extension of this CPU (``avx512f``, ``avx2`` or ``-``)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next(line for line in f if line.startswith("flags")).split()
-    except (OSError, StopIteration):
-        return "-"
-    return next((f for f in ("avx512f", "avx2") if f in flags), "-")
+    return next((f for f in ("avx512f", "avx2") if f in cpu_info()["isa"]), "-")
 
 
 def _load() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split()[:3])
-    except OSError:
-        return "-"
+    load = load_average()
+    return " ".join(f"{x:.2f}" for x in load) if load else "-"
 
 
 def _recall(idx, nxt, approx) -> tuple[int, int]:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -38,26 +37,20 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
+from torchrl_hcg.utils.provenance import cpu_info, load_average  # noqa: E402
+
 MODES = ("sync", "overlap")
 
 
 def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    """The CPU's model name (:func:`torchrl_hcg.utils.provenance.cpu_info`)."""
+    return cpu_info()["model"]
 
 
 def load() -> str:
     """The 1, 5 and 15 minute load averages."""
-    try:
-        return " ".join(f"{x:.2f}" for x in os.getloadavg())
-    except OSError:
-        return "n/a"
+    avg = load_average()
+    return " ".join(f"{x:.2f}" for x in avg) if avg else "n/a"
 
 
 def compose(scale: str, env: str, mode: str, cycles: int, extra: list[str]) -> Any:

@@ -34,7 +34,6 @@ import argparse
 import copy
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -52,6 +51,8 @@ from torch import nn
 
 # run from a checkout without installing the package
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from torchrl_hcg.utils import provenance  # noqa: E402
 
 GOALS = {"collector": 0.9, "train_loop": 2.0}
 MODE_GOALS = {"fp32": 1.0, "fp32-fast": 1.0, "fp32-compile": 1.0, "bf16": 1.8, "bf16-compile": 1.8}
@@ -89,35 +90,11 @@ QUICK = Sizes(repeats=2, a_steps=300, b_updates=40, b_calls=1, b_prefill_episode
 
 # ---------------------------------------------------------------------- machine / versions
 def machine_info(threads: int) -> dict[str, Any]:
-    cpu = platform.processor() or "unknown"
-    flags: set[str] = set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name") and cpu in ("unknown", "", "x86_64"):
-                    cpu = line.split(":", 1)[1].strip()
-                if line.startswith("flags") and not flags:
-                    flags = set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = (float("nan"),) * 3
-    return {
-        "cpu": cpu,
-        "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
-        "cores": os.cpu_count(),
-        "usable_cores": usable,
-        "torch_threads": torch.get_num_threads(),
-        "requested_threads": threads,
-        "loadavg": [round(x, 2) for x in load],
-        "python": platform.python_version(),
-    }
+    """The CPU (model, kernel-deciding flags, cores), torch threads, load and Python version
+    (:func:`torchrl_hcg.utils.provenance.machine_info`, flattened for this report)."""
+    info = provenance.machine_info(threads)
+    cpu = info.pop("cpu")
+    return {"cpu": cpu["model"], "isa": cpu["isa"], "cores": cpu["cores"], "usable_cores": cpu["usable_cores"], **info}
 
 
 def versions() -> dict[str, str]:
@@ -735,7 +712,7 @@ def main(argv: list[str] | None = None) -> int:
     if "c" in args.only and not sb3_ok:
         print("(c) train loop env steps/s: SKIPPED (stable-baselines3 not installed)")
     elapsed = time.perf_counter() - t_start
-    info["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
+    info["loadavg_end"] = provenance.load_average()
     print(f"total {elapsed:.1f} s, loadavg at the end {info['loadavg_end']}")
 
     if args.json:

@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,17 +28,14 @@ from _synthetic import random_walk_episodes  # noqa: E402
 
 from torchrl_hcg.data import NeighbourIndex, ReplayNeighbourIndex, make_episode_buffer  # noqa: E402
 from torchrl_hcg.modules import GoalNormalizer  # noqa: E402
+from torchrl_hcg.utils.provenance import cpu_info  # noqa: E402
 
 logger = logging.getLogger("whole_buffer_index")
 T, DS, DG, DA = 50, 25, 3, 4
 
 
 def _cpu() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        return next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-    except (OSError, subprocess.CalledProcessError, StopIteration):
-        return platform.processor() or "unknown CPU"
+    return cpu_info()["model"]
 
 
 def bench(rb, eps, norm, max_points: int | None, nprobes: list[int], repeats: int, search: str = "knn") -> None:

@@ -10,7 +10,8 @@ checkpoint/). Run the same command again after an interruption: finished runs ar
 skipped and interrupted ones resume from their last checkpoint. Everything after ``--``
 is passed to every run as hydra overrides. ``--jobs`` defaults to the number of cores.
 ``--export DEST`` copies the finished runs' small files (no checkpoints) into DEST, a
-folder to commit that plot_results.py reads like ROOT. ``--vary KEY=V1,V2`` adds
+folder to commit that plot_results.py reads like ROOT (``--unfinished``: runs in progress
+too, with PROGRESS.json; ``--note TEXT``: stored in each DONE.json / PROGRESS.json). ``--vary KEY=V1,V2`` adds
 one-at-a-time ablation runs (Figure 3) in ROOT/<task>/<method>,KEY=V/seed<k>. At the end
 the script writes Figure 2 (and Figure 3 with ``--vary``) into ROOT and logs them to an
 offline wandb run in ROOT/figures.
@@ -45,6 +46,9 @@ def main(argv=None) -> int:
     ap.add_argument("--export", metavar="DEST", default=None,
                     help="copy the finished runs' metrics, config and DONE.json (no checkpoints) into "
                          "DEST/<task>/<method>/seed<k>, a folder to commit, and exit")
+    ap.add_argument("--unfinished", action="store_true",
+                    help="with --export: also export runs that have logged an epoch, with PROGRESS.json")
+    ap.add_argument("--note", default=None, help="with --export: a note stored in each DONE.json / PROGRESS.json")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
@@ -60,8 +64,9 @@ def main(argv=None) -> int:
         print("\n".join(grid_status(runs, jobs=args.jobs)))
         return 0
     if args.export:
-        written = export_runs(runs, args.export)
-        logging.info("exported %d of %d runs (the finished ones) to %s", len(written), len(runs), args.export)
+        written = export_runs(runs, args.export, unfinished=args.unfinished, note=args.note)
+        which = "finished or started" if args.unfinished else "the finished ones"
+        logging.info("exported %d of %d runs (%s) to %s", len(written), len(runs), which, args.export)
         return 0
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))

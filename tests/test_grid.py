@@ -163,3 +163,38 @@ def test_export_leaves_no_machine_path(tmp_path, monkeypatch):
     assert done["command"] == [".venv/bin/python", "recipes/ddpg_hcg.py", "logger.run_dir=runs/g/T/her/seed0"]
     assert (out / "config.yaml").read_text() == "resume: runs/g/T/her/seed0\nlogger:\n  run_dir: runs/g/T/her/seed0\n"
     assert str(tmp_path) not in (out / "config.yaml").read_text() + (out / "DONE.json").read_text()
+
+
+def test_export_of_unfinished_runs_with_progress_and_note(tmp_path, monkeypatch):
+    import json
+
+    from torchrl_hcg.utils.grid import export_runs, plan_grid
+
+    monkeypatch.chdir(tmp_path)
+    runs = plan_grid(tmp_path / "runs", ["T"], ["her"], [0, 1, 2])
+    started, logged, _ = runs  # seed 0: no epoch logged yet; seed 1: two epochs; seed 2: never started
+    for run in (started, logged):
+        run.run_dir.mkdir(parents=True)
+        (run.run_dir / "config.yaml").write_text(f"logger:\n  run_dir: {run.run_dir}\n")
+    rows = [{"epoch": 1, "env_steps": 100000.0, "eval/success_rate": 0.07},
+            {"epoch": 2, "env_steps": 200000.0, "eval/success_rate": 0.09}]
+    (logged.run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"epoch": 3, "en')
+    (started.run_dir / "metrics.jsonl").write_text("")
+    seg = {"event": "start", "argv": ["ddpg_hcg.py", f"logger.run_dir={logged.run_dir}"], "env_steps": 0}
+    (logged.run_dir / "provenance.jsonl").write_text(json.dumps(seg) + "\n")
+    dest = tmp_path / "docs" / "runs"
+    assert export_runs(runs, dest) == []  # by default only finished runs
+    (out,) = export_runs(runs, dest, unfinished=True, note="tag paper-23")
+    assert out == dest / "T" / "her" / "seed1"
+    progress = json.loads((out / "PROGRESS.json").read_text())
+    assert progress == {"finished": False, "epochs": 2, "env_steps": 200000, "success_rate": 0.09,
+                        "note": "tag paper-23"}
+    assert not (out / "DONE.json").exists()
+    assert json.loads((out / "provenance.jsonl").read_text())["argv"][1] == "logger.run_dir=runs/T/her/seed1"
+    assert str(tmp_path) not in "".join(p.read_text() for p in out.iterdir())
+    # the run finishes: a later export replaces the partial one, PROGRESS.json goes, the note joins DONE.json
+    (logged.run_dir / "DONE.json").write_text(json.dumps({"command": ["x"], "seconds": 2.0}))
+    (logged.run_dir / "provenance.jsonl").unlink()  # (an older run folder, written before provenance existed)
+    (out,) = export_runs(runs, dest, unfinished=True, note="tag paper-23")
+    assert sorted(p.name for p in out.iterdir()) == ["DONE.json", "config.yaml", "metrics.jsonl"]
+    assert json.loads((out / "DONE.json").read_text()) == {"command": ["x"], "seconds": 2.0, "note": "tag paper-23"}

@@ -103,14 +103,10 @@ def test_multirun_with_resume_auto_is_a_resumable_grid(tmp_path):
 def _cpu_key() -> str:
     """``vendor_id``-ISA of this CPU (``GenuineIntel-avx512``, ``AuthenticAMD-avx2``, ...): the
     family whose fp32 kernels (and so whose floats) a reference run shares."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return "unknown"
-    vendor = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("vendor_id")), "unknown")
-    flags = next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), [])
-    isa = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
-    return f"{vendor}-{isa}"
+    from torchrl_hcg.utils.provenance import cpu_info
+
+    cpu = cpu_info()
+    return f"{cpu['vendor']}-{cpu['level']}"
 
 
 #: where the reference curves of each CPU family lie (tests/data/reproduce/README.md)

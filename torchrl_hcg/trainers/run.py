@@ -33,6 +33,7 @@ from torchrl_hcg.trainers.checkpoint import GENERATIONS, POINTER, CheckpointDir,
 from torchrl_hcg.trainers.config import RecipeConfig
 from torchrl_hcg.trainers.ddpg import GoalDDPGTrainer
 from torchrl_hcg.trainers.runlock import RunLock
+from torchrl_hcg.utils.provenance import PROVENANCE, record_segment
 from torchrl_hcg.utils.run_logger import RunLogger
 
 logger = logging.getLogger("ddpg_hcg")
@@ -63,7 +64,7 @@ _RUN_SELECTORS = ("resume", "overwrite")
 #: files a run writes in its folder; ``overwrite=true`` removes them before the new run starts
 RUN_FILES = (
     "metrics.jsonl", "metrics.csv", "torchrl_csv", "success_rate.png", "DONE.json", "replay_memmap",
-    POINTER, GENERATIONS,
+    POINTER, GENERATIONS, PROVENANCE,
 )
 
 
@@ -340,8 +341,9 @@ def train_from_config(
     points at the last one); see :func:`resolve_run` for ``resume`` and ``overwrite``. The
     run holds ``run_dir/run.lock`` throughout: a second process on the folder fails at once.
     Files are written in this order: lock (and, under hydra, the process's log file),
-    (resume: checkpoint loaded), ``config.yaml``, metrics; an error before that leaves the
-    run's files as they were.
+    (resume: checkpoint loaded), ``config.yaml``, a line of ``provenance.jsonl`` (the commit,
+    CPU and library versions of this process: :mod:`torchrl_hcg.utils.provenance`), metrics;
+    an error before that leaves the run's files as they were.
 
     Raises:
         ~torchrl_hcg.trainers.runlock.RunLockedError: another process holds the folder.
@@ -377,6 +379,10 @@ def train_from_config(
                     logger.warning("overwrite=true: removing the run in %s", run_dir)
                 _clear_run(run_dir)  # nothing of a run is left here (checked above): stale scratch only
             atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+            record_segment(
+                run_dir, "resume" if resuming else "start", env_steps=int(trainer.counters.env_steps),
+                threads=int(cfg.threads), device=str(cfg.device),
+            )
             if resuming:
                 logger.info("resuming %s with overrides %s", run_dir, list(cli_overrides))
             run_logger = RunLogger(

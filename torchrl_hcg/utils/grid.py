@@ -16,12 +16,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_hcg.utils.plotting import read_metrics, run_folder
+from torchrl_hcg.utils.provenance import PROVENANCE
 
 logger = logging.getLogger(__name__)
 
 DONE = "DONE.json"
-# what export_runs keeps of a finished run: its curves, its resolved config and the command
-EXPORT_FILES = ("metrics.jsonl", "metrics.csv", "config.yaml", DONE)
+#: what :func:`export_runs` writes for a run exported before it finished
+PROGRESS = "PROGRESS.json"
+# what export_runs keeps of a run: its curves, its resolved config, the command, and the
+# commit, CPU and versions of each process that trained it
+EXPORT_FILES = ("metrics.jsonl", "metrics.csv", "config.yaml", DONE, PROVENANCE)
+#: the exported files whose text may hold paths of the machine
+_PATH_FILES = ("config.yaml", DONE, PROVENANCE)
 ORDERS = ("seeds", "methods")  # plan_grid: seed by seed (every method at a seed first) | method by method
 
 
@@ -248,15 +254,25 @@ def portable_paths(text: str, root: str | os.PathLike | None = None) -> str:
     return _ABS_PATH.sub(fix, text)
 
 
-def export_runs(runs: Sequence[GridRun], dest: str | os.PathLike) -> list[Path]:
+def export_runs(
+    runs: Sequence[GridRun], dest: str | os.PathLike, *, unfinished: bool = False, note: str | None = None
+) -> list[Path]:
     """Copies the small files of every finished run (``EXPORT_FILES``: metrics, resolved
-    config, ``DONE.json`` with the command and seconds) into ``dest/<task>/<method>/seed<k>``,
-    leaving out checkpoints (hundreds of MB, the replay buffer) and logger folders.
+    config, ``DONE.json`` with the command and seconds, ``provenance.jsonl`` with the commit,
+    CPU and versions of each training process) into ``dest/<task>/<method>/seed<k>``, leaving
+    out checkpoints (hundreds of MB, the replay buffer) and logger folders. Paths of the
+    machine in the copied text become relative (:func:`portable_paths`).
 
     ``dest`` is a folder to commit: :func:`~torchrl_hcg.utils.plotting.load_runs` and
     ``recipes/plot_results.py`` read it like a grid root, and a grid pointed at it skips its
-    runs as finished. Unfinished runs are not copied; a run already in ``dest`` is replaced.
-    Returns the destination folders written.
+    runs as finished. With ``unfinished``, a run that has logged an epoch but not finished is
+    exported too, with ``PROGRESS.json`` (``finished: false``, the epochs and env steps
+    logged, the last success) in place of ``DONE.json``: a long run's curve so far (a grid
+    pointed at ``dest`` cannot resume it, it has no checkpoint, and refuses to start it over
+    its metrics). A run already in ``dest`` is replaced; once finished, its ``PROGRESS.json``
+    goes. ``note`` (the frozen tag the grid ran, the machine of a run older than
+    ``provenance.jsonl``, ...) is stored as ``"note"`` in each exported ``DONE.json`` or
+    ``PROGRESS.json``. Returns the destination folders written.
 
     Examples:
         >>> import tempfile
@@ -268,19 +284,36 @@ def export_runs(runs: Sequence[GridRun], dest: str | os.PathLike) -> list[Path]:
         >>> [p.relative_to(dst).as_posix() for p in export_runs([done, todo], dst)]
         ['T/her/seed0']
         >>> sorted(p.name for p in (Path(dst) / "T" / "her" / "seed0").iterdir())
-        ['DONE.json', 'config.yaml', 'metrics.csv', 'metrics.jsonl']
+        ['DONE.json', 'config.yaml', 'metrics.csv', 'metrics.jsonl', 'provenance.jsonl']
     """
     written = []
     for run in runs:
+        evals = []
         if not run.done:
-            continue
+            if not unfinished or not (run.run_dir / "metrics.jsonl").exists():
+                continue
+            evals = [r for r in read_metrics(run.run_dir / "metrics.jsonl") if "eval/success_rate" in r]
+            if not evals:
+                continue
         out = run_folder(dest, run.task, run.method, run.seed)
         out.mkdir(parents=True, exist_ok=True)
         for name in EXPORT_FILES:
             if (run.run_dir / name).exists():
                 shutil.copy2(run.run_dir / name, out / name)
-                if name in ("config.yaml", DONE):  # commands and run folders: no machine paths
+                if name in _PATH_FILES:  # commands and run folders: no machine paths
                     (out / name).write_text(portable_paths((out / name).read_text()))
+            elif (out / name).exists():
+                (out / name).unlink()  # left from an earlier export of this run
+        if run.done:
+            (out / PROGRESS).unlink(missing_ok=True)
+            if note is not None:
+                info = json.loads((out / DONE).read_text())
+                (out / DONE).write_text(json.dumps({**info, "note": note}, indent=1) + "\n")
+        else:
+            last = evals[-1]
+            info = {"finished": False, "epochs": len(evals), "env_steps": int(last.get("env_steps", 0)),
+                    "success_rate": last["eval/success_rate"], **({"note": note} if note is not None else {})}
+            (out / PROGRESS).write_text(json.dumps(info, indent=1) + "\n")
         written.append(out)
     return written
 
