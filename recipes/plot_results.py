@@ -14,7 +14,8 @@ also logged to an offline wandb run in ``ROOT/figures`` (``--wandb disabled`` to
 Prints the table of median success at each step budget and the area under the median curve
 to each budget (``torchrl_hcg.utils.tables.budget_table``); ``--intervals BUDGET`` adds the
 IQM over seeds with 95 % stratified-bootstrap intervals and P(method > --reference)
-(``torchrl_hcg.utils.tables.interval_table_rows``).
+(``torchrl_hcg.utils.tables.interval_table_rows``), and ``--reach 0.5`` the env steps to
+reach that success with P(sooner than --reference) (``reach_table_rows``).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ import argparse
 from pathlib import Path
 
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves, plot_metrics
-from torchrl_hcg.utils.tables import budget_table, interval_table_rows, window_table
+from torchrl_hcg.utils.tables import budget_table, interval_table_rows, reach_table_rows, window_table
 
 
 def main(argv=None) -> int:
@@ -46,6 +47,9 @@ def main(argv=None) -> int:
                     help="also print IQM and 95%% stratified-bootstrap intervals over seeds at this budget "
                          "(success, AUC, --window mean) and P(AUC > --reference)")
     ap.add_argument("--reference", default="her", help="the method P(AUC > reference) compares with")
+    ap.add_argument("--reach", type=float, default=None, metavar="SUCCESS",
+                    help="with --intervals: also print the env steps each method's seeds took to reach this "
+                         "success (IQM [95%% CI]) and P(sooner than --reference)")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"])
     args = ap.parse_args(argv)
     all_runs = {k: v for k, v in load_runs(args.root, seeds=args.seeds).items()
@@ -64,6 +68,10 @@ def main(argv=None) -> int:
     if args.intervals:
         print("\n".join(interval_table_rows(runs, args.intervals, window=tuple(args.window) if args.window else None,
                                            reference=args.reference)))
+        if args.reach is not None:
+            print("\n".join(reach_table_rows(runs, args.reach, args.intervals, reference=args.reference)))
+    elif args.reach is not None:
+        raise SystemExit("--reach needs --intervals BUDGET (the budget by which a seed counts as not reaching it)")
     if args.ablation:
         out = Path(args.ablation_out or Path(args.out).with_name(Path(args.out).stem + "_ablation.png"))
         try:

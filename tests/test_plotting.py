@@ -134,6 +134,13 @@ def test_plot_results_script_metrics_and_window(tmp_path):
     assert (tmp_path / "f2_metrics.png").exists()
     bad = subprocess.run(base + ["--metrics", "hcg/entropy_p_he"], capture_output=True, text=True)
     assert bad.returncode != 0 and "hcg/entropy_p_he" in bad.stderr and "eval/success_rate" in bad.stderr
+    _write(tmp_path, "T", "hcg", 0, [0.6, 0.8])
+    reach = subprocess.run(base + ["--intervals", "2000", "--reach", "0.5"], capture_output=True, text=True)
+    assert reach.returncode == 0, reach.stderr
+    # hcg: 0.6 at 1k from (0, 0) -> 0.5 at 833 steps; her never (0.2 by 2k): hcg sooner for certain
+    assert "| T | hcg | 1/1 | 833 [833, 833] (IQM [95% CI]) | 1.00 [1.00, 1.00] |" in reach.stdout.splitlines()
+    no_budget = subprocess.run(base + ["--reach", "0.5"], capture_output=True, text=True)
+    assert no_budget.returncode != 0 and "--reach needs --intervals" in no_budget.stderr
 
 
 def test_load_runs_seed_filter(tmp_path):

@@ -52,3 +52,46 @@ def test_window_means_per_seed_and_over_seeds():
     assert hcg == "| Push | hcg | 0/1 | – | – |"
     with pytest.raises(ValueError, match="hi > lo"):
         window_table(runs, 3000, 3000)
+
+
+def test_steps_to_reach_interpolates_and_censors_at_the_budget():
+    import math
+
+    from torchrl_hcg.utils.tables import steps_to_reach
+
+    # 0.3 at 2k, 0.7 at 3k: 0.5 is reached half way, at 2.5k
+    assert steps_to_reach(_rows(0.1, 0.3, 0.7), 0.5, budget=3000) == 2500.0
+    # an evaluation exactly at the threshold is where it is reached (0.5 at 2k)
+    assert steps_to_reach(_rows(0.1, 0.5, 0.9), 0.5, budget=3000) == 2000.0
+    # reached at the first evaluation: from (0, 0), 0.8 at 1k -> 0.5 at 625 steps
+    assert steps_to_reach(_rows(0.8), 0.5, budget=1000) == 625.0
+    # rows in any order; rows past the budget do not count (0.9 at 4k > budget 3k): censored
+    rows = _rows(0.1, 0.2, 0.3, 0.9)[::-1]
+    assert steps_to_reach(rows, 0.5, budget=4000) == 3000 + 0.2 / 0.6 * 1000
+    assert steps_to_reach(rows, 0.5, budget=3000) == math.inf
+    # a run stopped at 2k without reaching it says nothing about a 3k budget
+    assert steps_to_reach(_rows(0.1, 0.2), 0.5, budget=3000) is None
+    # a success of None (an evaluation not logged) is skipped
+    assert steps_to_reach([*_rows(0.1), {"env_steps": 2000, "eval/success_rate": None},
+                           {"env_steps": 3000, "eval/success_rate": 0.9}], 0.5, budget=3000) == 2000.0
+
+
+def test_reach_table_counts_censored_seeds_as_ties():
+    from torchrl_hcg.utils.tables import reach_table_rows
+
+    runs = {
+        ("Push", "her"): [_rows(0.1, 0.6, 0.9), _rows(0.1, 0.2, 0.3), _rows(0.0, 0.0)],  # 1.8k, never, stopped
+        ("Push", "hcg"): [_rows(0.1, 0.2, 0.3), _rows(0.1, 0.3, 0.4)],  # never, never
+        ("Push", "ebp"): [_rows(0.5, 0.5, 0.5), _rows(0.1, 0.5, 0.5), _rows(0.1, 0.9, 1.0)],  # 1k, 2k, 1.5k
+    }
+    head, rule, ebp, hcg, her = reach_table_rows(runs, 0.5, 3000, reps=200)
+    assert head == "| task | method | seeds reaching 0.5 by 3k | env steps to 0.5 | P(sooner than her) [95% CI] |"
+    cells = lambda line: [c.strip() for c in line.strip("|").split("|")]  # noqa: E731
+    # her: 0.1 at 1k, 0.6 at 2k -> 1k + 0.4/0.5 * 1k = 1.8k; the run stopped at 2k is left out
+    assert cells(her)[2:] == ["1/2", "> 3k (median)", "–"]
+    # hcg never reaches it: each of its seeds ties with her's censored seed (1/2) and loses to 1.8k (0)
+    assert cells(hcg)[2:4] == ["0/2", "> 3k (median)"] and cells(hcg)[4].startswith("0.25 [")
+    # ebp: 1k (0.5 at 1k from (0, 0)), 2k, 1.5k: IQM of 3 values = their mean 1.5k; each is sooner than 1.8k
+    # except 2k, and sooner than never: P = (2 + 1 + 2) / 6
+    assert cells(ebp)[2] == "3/3" and cells(ebp)[3].startswith("1500 [1000, 2000]")
+    assert cells(ebp)[4].startswith(f"{5 / 6:.2f} [")

@@ -7,7 +7,7 @@ import numpy as np
 
 from torchrl_hcg.utils.plotting import curve_stats
 
-__all__ = ["budget_table", "interval_table_rows", "seed_scores", "window_table"]
+__all__ = ["budget_table", "interval_table_rows", "reach_table_rows", "seed_scores", "steps_to_reach", "window_table"]
 
 
 def _reached(rows: Sequence[dict], budget: float, x: str, y: str) -> bool:
@@ -204,4 +204,96 @@ def interval_table_rows(
                 p, lo, hi = probability_of_improvement_ci(sc["auc"], ref["auc"], reps=reps)
                 cells.append(f"{p:.2f} [{lo:.2f}, {hi:.2f}]")
         lines.append(f"| {task} | {method} | {sc['auc'].size} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def steps_to_reach(
+    rows: Sequence[dict],
+    threshold: float,
+    *,
+    budget: float,
+    x: str = "env_steps",
+    y: str = "eval/success_rate",
+) -> float | None:
+    """The env steps at which a run's success first reaches ``threshold``, interpolated
+    linearly between the last evaluation below it and the first at or above it (from
+    ``(0, 0)`` before the first evaluation); ``inf`` if no evaluation up to ``budget``
+    reaches it and the run got to ``budget`` (censored at the budget); ``None`` if it did
+    neither (the run stopped earlier: unknown).
+
+    Examples:
+        >>> rows = lambda *v: [{"env_steps": 100 * (i + 1), "eval/success_rate": s} for i, s in enumerate(v)]
+        >>> steps_to_reach(rows(0.1, 0.3, 0.7), 0.5, budget=300)  # between 200 (0.3) and 300 (0.7)
+        250.0
+        >>> steps_to_reach(rows(0.1, 0.3), 0.5, budget=200), steps_to_reach(rows(0.1), 0.5, budget=200)
+        (inf, None)
+    """
+    prev_x, prev_y = 0.0, 0.0
+    for r in sorted((r for r in rows if r.get(y) is not None and r[x] <= budget), key=lambda r: r[x]):
+        cx, cy = float(r[x]), float(r[y])
+        if cy >= threshold:  # > prev_y, which was below it
+            return prev_x + (threshold - prev_y) / (cy - prev_y) * (cx - prev_x)
+        prev_x, prev_y = cx, cy
+    return float("inf") if _reached(rows, budget, x, y) else None
+
+
+def reach_table_rows(
+    runs: Mapping[tuple[str, str], Sequence[Sequence[dict]]],
+    threshold: float,
+    budget: float,
+    *,
+    reference: str | None = "her",
+    reps: int = 2000,
+    x: str = "env_steps",
+    y: str = "eval/success_rate",
+) -> list[str]:
+    """Markdown rows: per ``(task, method)``, the env steps each seed took to reach success
+    ``threshold`` (:func:`steps_to_reach`), their IQM with a 95 % stratified-bootstrap
+    interval when every seed reached it within ``budget`` (else the median, ``> budget``
+    when most did not), and ``P(sooner than reference)``: the probability that a seed of
+    the method reaches ``threshold`` in fewer steps than a seed of ``reference`` (seeds
+    that never reach it tie at the budget; Mann-Whitney, bootstrap interval). Seeds that
+    stopped before ``budget`` without reaching it are left out.
+
+    Examples:
+        >>> rows = lambda *v: [{"env_steps": 100 * (i + 1), "eval/success_rate": s} for i, s in enumerate(v)]
+        >>> runs = {("T", "her"): [rows(0.0, 0.2, 0.6), rows(0.0, 0.1, 0.3)],
+        ...         ("T", "hcg"): [rows(0.0, 1.0, 1.0), rows(0.5, 0.9, 1.0)]}
+        >>> for line in reach_table_rows(runs, 0.5, 300, reps=100): print(line)
+        | task | method | seeds reaching 0.5 by 0.3k | env steps to 0.5 | P(sooner than her) [95% CI] |
+        |---|---|---|---|---|
+        | T | hcg | 2/2 | 125 [100, 150] (IQM [95% CI]) | 1.00 [1.00, 1.00] |
+        | T | her | 1/2 | > 0.3k (median) | – |
+    """  # noqa: E501 (a doctest output row)
+    from torchrl_hcg.utils.stats import iqm, probability_of_improvement_ci, stratified_bootstrap_ci
+
+    b = f"{budget / 1000:g}k"
+    lines = [f"| task | method | seeds reaching {threshold:g} by {b} | env steps to {threshold:g} | "
+             + (f"P(sooner than {reference}) [95% CI] |" if reference else ""),
+             "|---|---|---|---|" + ("---|" if reference else "")]
+    steps = {k: np.array([v for v in (steps_to_reach(r, threshold, budget=budget, x=x, y=y) for r in seeds)
+                          if v is not None]) for k, seeds in runs.items()}
+
+    def fmt(v: float) -> str:
+        return f"> {b}" if np.isinf(v) else f"{v:.0f}" if v < 10_000 else f"{v / 1000:.0f}k"
+
+    for (task, method), st in sorted(steps.items()):
+        reached = int(np.isfinite(st).sum())
+        if st.size == 0:
+            cell = "–"
+        elif reached == st.size:
+            point, lo, hi = stratified_bootstrap_ci(st, iqm, reps=reps)
+            cell = f"{fmt(point)} [{fmt(lo)}, {fmt(hi)}] (IQM [95% CI])"
+        else:
+            cell = f"{fmt(float(np.median(st)))} (median)"
+        line = f"| {task} | {method} | {reached}/{st.size} | {cell} |"
+        if reference:
+            ref = steps.get((task, reference))
+            if method == reference or ref is None or ref.size == 0 or st.size == 0:
+                line += " – |"
+            else:
+                # sooner = fewer steps: P(-X > -Y); never reached (inf) ties with never reached
+                p, lo, hi = probability_of_improvement_ci(-st, -ref, reps=reps)
+                line += f" {p:.2f} [{lo:.2f}, {hi:.2f}] |"
+        lines.append(line)
     return lines
