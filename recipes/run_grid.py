@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 from pathlib import Path
 
 from torchrl_hcg.utils.grid import ORDERS, applies_to, export_runs, grid_status, parse_vary, plan_grid, run_grid
@@ -71,7 +72,8 @@ def main(argv=None) -> int:
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))
     with exit_on_termination():  # kill/SIGTERM stops the running runs too (each keeps its last checkpoint)
-        result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs)
+        result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs,
+                          grid_command=["python", "recipes/run_grid.py", *(sys.argv[1:] if argv is None else argv)])
     logging.info("grid: %d done, %d skipped (already finished), %d failed",
                  len(result["ok"]), len(result["skipped"]), len(result["failed"]))
     if not args.no_plot:

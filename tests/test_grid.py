@@ -49,6 +49,13 @@ def test_grid_runs_skips_finished_and_resumes(tmp_path):
     exported = plan_grid(dest, ["PointMassGoal-v0"], ["her", "hcg"], [0, 1])
     assert all(r.done and not (r.run_dir / "checkpoint").exists() for r in exported)
     assert load_runs(dest) == load_runs(tmp_path)
+    # the export says how to rerun the grid and which commit / CPU made each run, without machine paths
+    done = json.loads((exported[0].run_dir / "DONE.json").read_text())
+    assert done["grid_command"][:3] == ["python", "recipes/run_grid.py", "--root"]
+    assert done["grid_command"][3].endswith(tmp_path.name)
+    (seg,) = [json.loads(x) for x in (exported[0].run_dir / "provenance.jsonl").read_text().splitlines()]
+    assert seg["event"] == "start" and seg["machine"]["cpu"]["model"]
+    assert not any(str(tmp_path) in p.read_text() for r in exported for p in r.run_dir.iterdir())
 
     # interrupt one run: it has a checkpoint at epoch 1 but no DONE marker; ask for 2 epochs
     victim = runs[3]

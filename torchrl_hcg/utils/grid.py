@@ -327,12 +327,15 @@ def run_grid(
     on_event: Callable[[str, GridRun], None] | None = None,
     env: dict | None = None,
     stop_timeout: float = 120.0,
+    grid_command: Sequence[str] | None = None,
 ) -> dict[str, list[GridRun]]:
     """Runs every unfinished run (``jobs`` at a time), resuming interrupted ones.
 
     A run is finished when its folder holds ``DONE.json`` (written after the recipe exits
     with status 0); finished runs are skipped, so a partly finished grid picks up where it
-    stopped. Each run's stdout/stderr go to ``run_dir/grid.log``. Returns the runs by outcome.
+    stopped. Each run's stdout/stderr go to ``run_dir/grid.log``. ``DONE.json`` holds the
+    recipe command of the run's last process, its seconds, and ``grid_command`` (the command
+    that runs the whole grid again, when given). Returns the runs by outcome.
 
     If the grid is stopped (an exception in the calling thread: ``KeyboardInterrupt``, or the
     ``SystemExit`` that :func:`~torchrl_hcg.utils.signals.exit_on_termination` makes of a
@@ -374,7 +377,10 @@ def run_grid(
                 with live_lock:
                     live.discard(proc)
         if rc == 0:
-            (run.run_dir / DONE).write_text(json.dumps({"command": cmd, "seconds": time.time() - t0}))
+            done = {"command": cmd, "seconds": time.time() - t0}
+            if grid_command is not None:
+                done["grid_command"] = list(grid_command)
+            (run.run_dir / DONE).write_text(json.dumps(done))
             event("done", run)
             return "ok", run
         event(f"failed (exit {rc}, see {run.run_dir / 'grid.log'})", run)
