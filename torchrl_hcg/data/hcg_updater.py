@@ -23,6 +23,36 @@ class ValidityLoss(Protocol):
 
     ``validity(points, exclude)`` is ``F > ε2`` (Eq. 4) of indexed augmented states with the
     target networks; ``invalidate_cache()`` drops values cached at indexed points.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_hcg.data import HCGSampler, NeighbourIndex, ReplayNeighbourIndex, make_episode_buffer
+        >>> from torchrl_hcg.modules import GoalNormalizer
+        >>> class FirstHalfValid:  # F > eps2 at the first half of the evaluated points
+        ...     def __init__(self):
+        ...         self.invalidations = 0
+        ...     def validity(self, points, exclude=None):
+        ...         return torch.arange(points.shape[0]) < points.shape[0] // 2
+        ...     def invalidate_cache(self):
+        ...         self.invalidations += 1
+        >>> loss = FirstHalfValid()
+        >>> isinstance(loss, ValidityLoss)
+        True
+        >>> index = ReplayNeighbourIndex(GoalNormalizer(4, 2), NeighbourIndex(num_clusters=4))
+        >>> rb = make_episode_buffer(capacity=400, horizon=10, sampler=HCGSampler(index), batch_size=32)
+        >>> hcg = HCGUpdater(rb, loss, curriculum_every=1, min_valid=1)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> episodes = TensorDict({"observation": torch.randn(8, 10, 4, generator=g),
+        ...     "achieved_goal": torch.rand(8, 10, 2, generator=g), "desired_goal": torch.rand(8, 10, 2, generator=g),
+        ...     "action": torch.rand(8, 10, 2, generator=g),
+        ...     "next": {"achieved_goal": torch.rand(8, 10, 2, generator=g)}}, [8, 10])
+        >>> _ = rb.extend(episodes)
+        >>> hcg.after_extend(episodes)  # builds the index and drops the loss's cache
+        >>> _ = rb.sample()
+        >>> hcg.after_update()  # drops the cache again, then fits the curriculum on the valid points
+        >>> loss.invalidations, hcg.metrics()["hcg/index_points"], hcg.metrics()["hcg/valid_fraction"]
+        (2, 160, 0.5)
     """
 
     def validity(self, points: TensorDictBase, exclude: torch.Tensor | None = None) -> torch.Tensor: ...

@@ -24,7 +24,27 @@ PAYLOAD_KEYS = ("observation", "desired_goal", "achieved_goal", "action")
 class GoalFeatureNormalizer(Protocol):
     """What the index needs of a normaliser (e.g. :class:`~torchrl_hcg.modules.GoalNormalizer`):
     ``obs``, ``goal`` and ``rel_goal`` map raw tensors to normalised ones; ``obs_dim`` and
-    ``goal_dim`` are their widths."""
+    ``goal_dim`` are their widths.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_hcg.modules import GoalNormalizer
+        >>> isinstance(GoalNormalizer(obs_dim=3, goal_dim=2), GoalFeatureNormalizer)
+        True
+        >>> class Scale:  # any object with these five members will do
+        ...     obs_dim, goal_dim = 3, 2
+        ...     def obs(self, x):
+        ...         return x / 10
+        ...     def goal(self, x):
+        ...         return x
+        ...     def rel_goal(self, x):
+        ...         return 2 * x
+        >>> isinstance(Scale(), GoalFeatureNormalizer)
+        True
+        >>> index = ReplayNeighbourIndex(Scale())  # the index's search features are the normaliser's outputs
+        >>> index.features(torch.full((1, 3), 10.0), torch.tensor([[1.0, 2.0]]), torch.tensor([[0.5, 0.5]]))
+        (tensor([[1., 1., 1.]]), tensor([[1., 3.]]))
+    """
 
     obs_dim: int
     goal_dim: int

@@ -76,6 +76,25 @@ class GoalReward:
 
     Args:
         goal_dim (int, optional): the goal size the reward expects; ``None`` accepts any.
+
+    Examples:
+        >>> import torch
+        >>> class BoxReward(GoalReward):  # reached when every coordinate is within 0.1
+        ...     goal_dim = 2
+        ...     def success(self, achieved_goal, desired_goal):
+        ...         self._check(achieved_goal, desired_goal)
+        ...         return ((achieved_goal - desired_goal).abs() < 0.1).all(-1, keepdim=True)
+        >>> reward_fn = BoxReward()
+        >>> ag = torch.zeros(3, 2)
+        >>> dg = torch.tensor([[0.05, -0.05], [0.2, 0.0], [0.0, 0.09]])
+        >>> reward_fn(ag, dg).squeeze(-1)
+        tensor([ 0., -1.,  0.])
+        >>> reward_fn.success(ag, dg).squeeze(-1)
+        tensor([ True, False,  True])
+        >>> reward_fn(torch.zeros(3), torch.zeros(2))
+        Traceback (most recent call last):
+        ...
+        ValueError: BoxReward: last dimensions of the goals differ: achieved_goal shape (3,) vs desired_goal shape (2,).
     """
 
     goal_dim: int | None = None

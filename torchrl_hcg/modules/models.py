@@ -76,7 +76,20 @@ def _mlp(in_features: int, out_features: int, hidden: Sequence[int], layer_norm:
 
 
 class GoalActorNet(nn.Module):
-    """Deterministic policy π(s, g) = max_action · tanh(MLP(normalised features))."""
+    """Deterministic policy π(s, g) = max_action · tanh(MLP(normalised features)).
+
+    Examples:
+        >>> import torch
+        >>> actor = GoalActorNet(GoalNormalizer(obs_dim=4, goal_dim=2), action_dim=3, hidden=(8,), max_action=2.0)
+        >>> obs = torch.randn(5, 4, generator=torch.Generator().manual_seed(0))
+        >>> action = actor(obs, torch.zeros(5, 2), torch.zeros(5, 2))
+        >>> action.shape, bool(action.abs().max() <= 2.0)
+        (torch.Size([5, 3]), True)
+        >>> with torch.no_grad():  # a last layer that outputs 0, 20 and -20 whatever the input
+        ...     _ = actor.mlp[-1].weight.zero_(), actor.mlp[-1].bias.copy_(torch.tensor([0.0, 20.0, -20.0]))
+        >>> actor(obs, torch.zeros(5, 2), torch.zeros(5, 2))[0].detach()  # 2 * tanh(.)
+        tensor([ 0.,  2., -2.])
+    """
 
     def __init__(
         self,
@@ -99,7 +112,22 @@ class GoalActorNet(nn.Module):
 
 
 class GoalCriticNet(nn.Module):
-    """Q(s, g, a) = MLP([normalised features, a / max_action])."""
+    """Q(s, g, a) = MLP([normalised features, a / max_action]).
+
+    Examples:
+        >>> import torch
+        >>> critic = GoalCriticNet(GoalNormalizer(obs_dim=4, goal_dim=2), action_dim=2, hidden=(8,), max_action=2.0)
+        >>> obs, goal = torch.zeros(5, 4), torch.zeros(5, 2)
+        >>> critic(obs, goal, goal, torch.ones(5, 2)).shape
+        torch.Size([5, 1])
+        >>> linear = GoalCriticNet(GoalNormalizer(4, 2), action_dim=2, hidden=(), max_action=2.0)
+        >>> linear.mlp[0]  # no hidden layer: Q is linear in its 4 + 2 features and the 2 scaled actions
+        Linear(in_features=8, out_features=1, bias=True)
+        >>> with torch.no_grad():  # Q = sum of the scaled actions + 1
+        ...     _ = linear.mlp[0].weight.copy_(torch.tensor([[0.0] * 6 + [1.0, 1.0]])), linear.mlp[0].bias.fill_(1.0)
+        >>> linear(obs[:1], goal[:1], goal[:1], torch.tensor([[2.0, -1.0]])).detach()  # 2/2 - 1/2 + 1
+        tensor([[1.5000]])
+    """
 
     def __init__(
         self,

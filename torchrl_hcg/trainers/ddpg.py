@@ -337,6 +337,21 @@ class GoalDDPGTrainer:
             (``collector.update_policy_weights_(collector_policy)``): an overlapped or a Ray
             collector. ``None`` (default): ``update_policy_weights_()``, for a collector
             sharing the learner's policy (in-process, or multiprocess with shared memory).
+
+    Examples:
+        >>> from torchrl_hcg.trainers import build_trainer
+        >>> cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "her", "size": 2000},
+        ...        "model": {"hidden": [16]}, "trainer": {"epochs": 1, "cycles_per_epoch": 1, "updates_per_cycle": 2,
+        ...        "batch_size": 16, "test_episodes": 1}}
+        >>> trainer = build_trainer(cfg)  # a GoalDDPGTrainer wired from the config
+        >>> type(trainer).__name__, trainer.horizon
+        ('GoalDDPGTrainer', 25)
+        >>> metrics = trainer.train()[-1]  # one epoch of one cycle: 2 episodes of T=25 steps, 2 gradient steps
+        >>> metrics["epoch"], metrics["env_steps"], metrics["episodes"], metrics["grad_steps"]
+        (1, 50, 2, 2)
+        >>> len(trainer.replay_buffer), -25.0 <= metrics["eval/return"] <= 0.0  # a reward of -1 or 0 per step
+        (50, True)
+        >>> trainer.collector.shutdown()
     """
 
     def __init__(

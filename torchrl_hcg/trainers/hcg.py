@@ -42,6 +42,23 @@ class HCGHook:
     Keyword Args:
         rebuild_every, curriculum_every, validity_points, min_valid, p_ve_points, generator:
             as for :class:`~torchrl_hcg.data.HCGUpdater`.
+
+    Examples:
+        >>> from torchrl_hcg.trainers import build_trainer
+        >>> cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 2000}, "model": {"hidden": [16]},
+        ...        "hcg": {"num_clusters": 4, "curriculum_every": 1},
+        ...        "trainer": {"epochs": 1, "cycles_per_epoch": 1, "updates_per_cycle": 2, "batch_size": 16,
+        ...                    "test_episodes": 1}}
+        >>> trainer = build_trainer(cfg)  # replay.kind=hcg (the default) gives the trainer an HCGHook
+        >>> hook = trainer.hooks[0]
+        >>> type(hook).__name__, hook.index.is_empty, hook.sampler.curriculum.is_fitted
+        ('HCGHook', True, False)
+        >>> trainer.train()[-1]["env_steps"]  # one cycle: 2 episodes of 25 steps, then one curriculum update
+        50
+        >>> # the index holds 2 x 50 points drawn from the stored transitions; the curriculum is fitted
+        >>> hook.index.num_points, hook.metrics()["hcg/index_points"], hook.sampler.curriculum.is_fitted
+        (100, 100, True)
+        >>> trainer.collector.shutdown()
     """
 
     def __init__(
