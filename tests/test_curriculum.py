@@ -51,16 +51,25 @@ class TestSkew:
         assert d["entropy_p_ve"] == pytest.approx(h_ve)
         assert d["num_nonempty_clusters"] == 3
 
-    def test_alpha_minus_one_with_exact_histograms(self):
-        # p_ve = [0.9, 0.1]; sampled 900/100 with smoothing 1 -> p_he = [901/1002, 101/1002]
-        # p_skewed ∝ [0.9 * 1002/901, 0.1 * 1002/101] = [1.00089, 0.99208] -> ~[0.5022, 0.4978]
-        goals = torch.randn(10, 1)
+    @pytest.mark.parametrize(
+        "alpha, expected",
+        [
+            # p_ve = [0.9, 0.1]; sampled 900/100 with smoothing 1 -> p_he = [901/1002, 101/1002]
+            # alpha -1: p_skewed ∝ [0.9 * 1002/901, 0.1 * 1002/101] = [1.00089, 0.99208] -> [0.50222, 0.49778]
+            (-1.0, (0.9 * 1002 / 901, 0.1 * 1002 / 101)),
+            # alpha -0.5: ∝ [0.9 * (901/1002)^-0.5, 0.1 * (101/1002)^-0.5] = [0.94911, 0.31497] -> [0.75083, 0.24917]
+            (-0.5, (0.9 * (901 / 1002) ** -0.5, 0.1 * (101 / 1002) ** -0.5)),
+        ],
+    )
+    def test_eq8_with_exact_histograms(self, alpha, expected):
+        goals = torch.randn(10, 1, generator=torch.Generator().manual_seed(0))
         clusters = torch.tensor([0] * 9 + [1])
         sampled = torch.tensor([0] * 900 + [1] * 100)
-        gmm = ClusterSkewedGMM(alpha=-1.0, he_smoothing=1.0)
+        gmm = ClusterSkewedGMM(alpha=alpha, he_smoothing=1.0)
         gmm.update(goals, clusters, sampled, num_clusters=2)
+        torch.testing.assert_close(gmm.p_ve, torch.tensor([0.9, 0.1]))
         torch.testing.assert_close(gmm.p_he, torch.tensor([901 / 1002, 101 / 1002]))
-        a, b = 0.9 * 1002 / 901, 0.1 * 1002 / 101
+        a, b = expected
         torch.testing.assert_close(gmm.cluster_weights, torch.tensor([a / (a + b), b / (a + b)]))
 
     def test_alpha_zero_is_p_ve(self):

@@ -113,6 +113,36 @@ def test_skew_moves_sampled_goals_toward_the_rare_region():
     assert stats["hcg/entropy_p_skewed"] <= math.log(2) + 1e-6
 
 
+def test_sir_draw_has_the_hand_computed_probability():
+    """``"future"`` SIR with the ``ratio`` weights, p_{i+1}(g) / q(g), on two far-apart unit
+    Gaussians: a candidate in cluster k weighs p_skewed(k) / p_he(k) (the other component's
+    density is e^-10^4 smaller). Rows at t = T-2 have two future goals, ag_{T-1} at (0, 0) and
+    ag_T at (100, 100), and draw 2 candidates among them uniformly with replacement:
+    P(ag_T) = 1/4 (both candidates ag_T) + 1/2 (one each) * w1 / (w0 + w1)."""
+    rb, sampler, _ = _stock_buffer(use_curriculum=True)
+    st = rb.storage._storage
+    n = len(rb) // T
+    st["next", "achieved_goal"][:n, T - 2] = 0.0
+    st["next", "achieved_goal"][:n, T - 1] = 100.0
+    sampler.num_candidates = 2
+    p_skewed, p_he = (0.5, 0.5), (0.9, 0.1)
+    _two_gaussians(sampler, p_skewed=p_skewed, p_he=p_he)
+    w0, w1 = p_skewed[0] / p_he[0], p_skewed[1] / p_he[1]  # 0.556, 5.0
+    expected = 0.25 + 0.5 * w1 / (w0 + w1)  # 0.70 (HER future: 0.5)
+    B = 20_000
+    g = torch.Generator().manual_seed(0)
+    ep, t = torch.randint(n, (B,), generator=g), torch.full((B,), T - 2)
+    goals = sampler.curriculum_goals(rb.storage, ep, t, T)
+    far = (goals == 100.0).all(-1)
+    assert bool((far | (goals == 0.0).all(-1)).all())  # always one of the two future goals
+    # binomial sd sqrt(0.7 * 0.3 / 20000) = 0.0032: +-0.015 is 4.6 sd
+    assert abs(far.double().mean().item() - expected) < 0.015
+    # "density" weights p_{i+1} alone: equal cluster weights, equal densities -> HER's 0.5
+    sampler.weighting = "density"
+    far = (sampler.curriculum_goals(rb.storage, ep, t, T) == 100.0).all(-1)
+    assert abs(far.double().mean().item() - 0.5) < 0.015
+
+
 def test_alpha_zero_keeps_p_ve():
     rb, sampler, index = _stock_buffer(alpha=0.0)
     rb.sample(2048)

@@ -83,6 +83,56 @@ def test_schedules_follow_rebuild_every_and_curriculum_every():
     assert {"hcg/entropy_p_he", "hcg/entropy_p_skewed", "hcg/entropy_p_ve"} <= set(m)
 
 
+class ParityLoss:
+    """F > eps2 exactly at the points of even episodes (coded in observation[:, 0]); records
+    the points and the ``exclude`` rows it was asked about."""
+
+    def __init__(self):
+        self.calls = []
+
+    def validity(self, points, exclude=None):
+        self.calls.append((points, exclude))
+        return points["observation"][:, 0].long() % 2 == 0
+
+    def invalidate_cache(self):
+        pass
+
+
+@pytest.mark.parametrize("p_ve_points", ["all", "hindsight"])
+def test_p_ve_is_fitted_on_the_valid_points_only(p_ve_points):
+    rb, sampler, index = _parts()
+    loss = ParityLoss()
+    hcg = HCGUpdater(rb, loss, rebuild_every=100, curriculum_every=1, validity_points=48, min_valid=1,
+                     p_ve_points=p_ve_points, generator=torch.Generator().manual_seed(2))
+    eps = _episodes(6)
+    rb.extend(eps)
+    hcg.after_extend(eps)
+    seen = []
+    fit = sampler.update_curriculum
+    sampler.update_curriculum = lambda feats, clusters: seen.append((feats, clusters)) or fit(feats, clusters)
+    rb.sample()
+    hcg.after_update()
+    (points, exclude), = loss.calls
+    assert points.shape[0] == 48 < index.num_points  # validity_points of the indexed points
+    payload = index.index.payload
+    # exclude names each point's own row of the index (its own value is not its neighbour)
+    assert torch.equal(payload[exclude]["observation"], points["observation"])
+    valid = points["observation"][:, 0].long() % 2 == 0
+    keep = valid & (index.is_hindsight[exclude] if p_ve_points == "hindsight" else True)
+    assert 0 < int(keep.sum()) < 48
+    (feats, clusters), = seen
+    assert torch.equal(feats, payload["goal_feature"][exclude][keep])
+    assert torch.equal(clusters, index.index.cluster_of_points[exclude][keep])
+    assert hcg.metrics()["hcg/valid_fraction"] == pytest.approx(valid.float().mean().item())
+    # fewer valid points than min_valid: the curriculum falls back to every eligible point
+    hcg.min_valid = int(keep.sum()) + 1
+    rb.sample()
+    hcg.after_update()
+    (points, exclude), (feats, _) = loss.calls[-1], seen[-1]
+    eligible = index.is_hindsight[exclude] if p_ve_points == "hindsight" else torch.ones(48, dtype=torch.bool)
+    assert torch.equal(feats, payload["goal_feature"][exclude][eligible])
+
+
 def test_updater_without_loss_or_sampler():
     rb, sampler, index = _parts()
     hcg = HCGUpdater(rb, None, rebuild_every=2, curriculum_every=1, min_valid=1)

@@ -80,11 +80,39 @@ def test_final_and_episode_strategies():
             assert set(b["her_goal"][:, 1].long().unique().tolist()) == set(range(1, T + 1))
 
 
+def test_transitions_are_uniform_over_stored_episodes_and_steps():
+    # 5 episodes of T = 10 in a buffer of 8: 4096 draws, each episode 1/5, each step 1/10
+    # (binomial sd 0.006 and 0.005: +-0.03 is 5 sd and more)
+    rb, _ = _buffer()
+    rb.extend(coded_episodes(range(5), T))
+    _, ep_id, t = _draw(rb)
+    assert torch.allclose(torch.bincount(ep_id.long(), minlength=5).double() / 4096, torch.full((5,), 0.2,
+                          dtype=torch.float64), atol=0.03)
+    assert torch.allclose(torch.bincount(t, minlength=T).double() / 4096, torch.full((T,), 0.1,
+                          dtype=torch.float64), atol=0.03)
+    # after wrap-around (10 episodes through 4 rows) the 4 that are left share the draws
+    rb, _ = _buffer(capacity_eps=4)
+    for start in range(0, 10, 2):
+        rb.extend(coded_episodes([start, start + 1], T))
+    _, ep_id, _ = _draw(rb)
+    freq = torch.bincount(ep_id.long(), minlength=10).double() / 4096
+    assert bool((freq[:6] == 0).all()) and torch.allclose(freq[6:], torch.full((4,), 0.25, dtype=torch.float64),
+                                                          atol=0.03)
+
+
 def test_random_strategy_crosses_episodes():
     rb, _ = _buffer("random")
     rb.extend(coded_episodes(range(4), T))
     b, ep_id, _ = _draw(rb)
-    assert bool((b["her_goal"][:, 0] != ep_id).any())
+    goal_ep = b["her_goal"][:, 0].long()
+    assert bool((goal_ep != ep_id).any())
+    # the goal's episode is uniform over the 4 stored ones whatever the row's (never an unfilled row),
+    # and its step any of 1..T
+    for row_ep in range(4):
+        sel = ep_id.long() == row_ep
+        freq = torch.bincount(goal_ep[sel], minlength=4).double() / int(sel.sum())
+        assert freq.numel() == 4 and torch.allclose(freq, torch.full((4,), 0.25, dtype=torch.float64), atol=0.06)
+    assert set(b["her_goal"][:, 1].long().unique().tolist()) == set(range(1, T + 1))
 
 
 def test_wraparound_evicts_whole_episodes():

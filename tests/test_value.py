@@ -207,3 +207,33 @@ def test_hcg_estimator_settings_validated():
         HCGValueEstimator(gamma=0.9, index=index, target_values=None, lipschitz=-1.0)
     with pytest.raises(ValueError, match="familiarity must be one of"):
         HCGValueEstimator(gamma=0.9, index=index, target_values=None, familiarity="x")
+
+
+def test_eps2_defaults_to_the_threshold_tied_to_eq5():
+    """eps2=None (the default of the estimator, the loss and the recipe) is 1/(L*eps1), eps1
+    the index's radius: 1/(5 * 2) = 0.1 here; 1/(5 * 1) = 0.2 with the recipe's radius 1."""
+    from types import SimpleNamespace
+
+    from torchrl_hcg.data import NeighbourIndex, ReplayNeighbourIndex
+    from torchrl_hcg.modules import GoalNormalizer
+    from torchrl_hcg.objectives import HCGDDPGLoss
+    from torchrl_hcg.trainers import build_trainer
+
+    index = ReplayNeighbourIndex(GoalNormalizer(4, 2), NeighbourIndex(num_clusters=2, radius=2.0))
+    est = HCGValueEstimator(gamma=0.9, index=index, target_values=lambda td: (None, None))
+    assert est.eps2 == pytest.approx(0.1)
+    assert HCGValueEstimator(gamma=0.9, index=index, target_values=None, eps2=1.0).eps2 == 1.0
+    torch.manual_seed(0)
+    actor, critic, _ = make_goal_actor_critic(4, 2, 2, hidden=(8,))
+    assert HCGDDPGLoss(actor, critic, index, lipschitz=2.0).hcg_estimator.eps2 == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="index.index.radius"):
+        HCGValueEstimator(gamma=0.9, index=SimpleNamespace(), target_values=None)
+    with pytest.raises(ValueError, match="give eps2"):
+        HCGValueEstimator(gamma=0.9, index=index, target_values=None, lipschitz=0.0)
+    # the recipe's hcg.eps2=null gives the loss the same value as the library default
+    trainer = build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"size": 2000},
+                             "model": {"hidden": [16]}, "hcg": {"num_clusters": 4, "radius": 0.5}})
+    try:
+        assert trainer.loss.hcg_estimator.eps2 == pytest.approx(1 / (5.0 * 0.5))
+    finally:
+        trainer.collector.shutdown()

@@ -41,6 +41,7 @@ __all__ = [
     "hcg_next_value",
     "lipschitz_violation",
     "unfamiliar",
+    "tied_eps2",
 ]
 
 
@@ -171,6 +172,27 @@ def lipschitz_violation(
 
 
 #: ``familiarity``: when a next state counts as unfamiliar (Eq. 6's first case fails)
+def tied_eps2(lipschitz: float, radius: float) -> float:
+    """ε2 of Eq. 6 tied to Eq. 5: ``1 / (L·ε1)``. With F = 1 / max_i |Q'(x) − Q'(x_i)| a state
+    is then unfamiliar when some neighbour's value differs by at least L·ε1, more than Eq. 5
+    allows any neighbour inside the radius ε1 (the default of :class:`HCGValueEstimator`,
+    ``HCGDDPGLoss`` and the recipe's ``hcg.eps2=null``).
+
+    Raises:
+        ValueError: for ``L·ε1 = 0`` (no finite ε2: give ``eps2``).
+
+    Examples:
+        >>> tied_eps2(5.0, 1.0)
+        0.2
+        >>> tied_eps2(5.0, float("inf"))
+        0.0
+    """
+    span = float(lipschitz) * float(radius)
+    if span == 0 or math.isnan(span):
+        raise ValueError(f"eps2 tied to 1/(L*eps1) is undefined for L={lipschitz} and eps1={radius}; give eps2.")
+    return 1.0 / span
+
+
 FAMILIARITY_RULES = ("threshold", "lipschitz")  # F <= eps2 (Eq. 6 as written) | Eq. 5 broken
 
 

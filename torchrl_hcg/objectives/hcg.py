@@ -88,7 +88,8 @@ class HCGDDPGLoss(GoalDDPGLoss):
 
     Keyword Args:
         lipschitz: ``L`` of Eqs. 5 and 6.
-        eps2: likelihood threshold ``ε2``.
+        eps2: likelihood threshold ``ε2``; ``None`` (the default): ``1 / (L·ε1)``, tied to
+            Eq. 5 with ``ε1`` the index's radius (:func:`~torchrl_hcg.objectives.bounds.tied_eps2`).
         bound_mode: ``"replace"`` (Eq. 6: the bound replaces the value of an unfamiliar
             next state) or ``"max"`` (it may only raise it); see
             :func:`~torchrl_hcg.objectives.bounds.hcg_next_value`.
@@ -133,7 +134,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
         index: ReplayNeighbourIndex,
         *,
         lipschitz: float = 5.0,
-        eps2: float = 1.0,
+        eps2: float | None = None,
         bound_mode: str = "replace",
         familiarity: str = "threshold",
         min_neighbours: int = 1,

@@ -31,6 +31,7 @@ from torchrl_hcg.objectives.bounds import (
     likelihood,
     lipschitz_bound,
     lipschitz_violation,
+    tied_eps2,
     unfamiliar,
 )
 
@@ -162,7 +163,9 @@ class HCGValueEstimator(ClippedTD0Estimator):
             networks (:data:`TargetValues`), e.g. :class:`TargetQValues` or
             :meth:`HCGDDPGLoss.target_values <torchrl_hcg.objectives.HCGDDPGLoss.target_values>`.
         lipschitz: ``L`` of Eqs. 5 and 6.
-        eps2: likelihood threshold ``ε2``.
+        eps2: likelihood threshold ``ε2``; ``None`` (the default) ties it to Eq. 5:
+            ``1 / (L·ε1)`` with ``ε1`` the index's radius
+            (:func:`~torchrl_hcg.objectives.bounds.tied_eps2`: 0.2 for L = 5, ε1 = 1).
         bound_mode: ``"replace"`` (Eq. 6) or ``"max"`` (the bound may only raise the value);
             see :func:`~torchrl_hcg.objectives.bounds.hcg_next_value`.
         familiarity: ``"threshold"`` (``F <= ε2``, Eq. 6 as written) or ``"lipschitz"`` (Eq. 5
@@ -195,7 +198,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         index: ReplayNeighbourIndex,
         target_values: TargetValues,
         lipschitz: float = 5.0,
-        eps2: float = 1.0,
+        eps2: float | None = None,
         bound_mode: str = "replace",
         familiarity: str = "threshold",
         min_neighbours: int = 1,
@@ -208,6 +211,12 @@ class HCGValueEstimator(ClippedTD0Estimator):
         super().__init__(gamma=gamma, value_network=value_network, clip_min=clip_min, clip_max=clip_max, **kwargs)
         if lipschitz < 0:
             raise ValueError(f"lipschitz (L) must be >= 0, got {lipschitz}.")
+        if eps2 is None:
+            radius = getattr(getattr(index, "index", None), "radius", None)
+            if radius is None:
+                raise ValueError("eps2=None ties eps2 to 1/(L*eps1) with eps1 the index's radius "
+                                 f"(index.index.radius), which {type(index).__name__} does not have; give eps2.")
+            eps2 = tied_eps2(lipschitz, radius)
         if eps2 < 0:
             raise ValueError(f"eps2 must be >= 0, got {eps2}.")
         if familiarity not in FAMILIARITY_RULES:

@@ -29,6 +29,7 @@ from torchrl_hcg.data import (
 from torchrl_hcg.envs import GOAL_TASKS, make_goal_env, make_reward_fn, task_family
 from torchrl_hcg.envs import horizon as env_horizon
 from torchrl_hcg.modules import GaussianEpsilonExploration, make_goal_actor_critic
+from torchrl_hcg.objectives import bounds
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss, resolve_precision
 from torchrl_hcg.objectives.hcg import HCGDDPGLoss, resolve_neighbour_dtype
 from torchrl_hcg.trainers.config import merge_config, resolve_device
@@ -546,9 +547,9 @@ def balanced_state_weight(obs_dim: int, goal_dim: int) -> float:
 
 
 def tied_eps2(lipschitz: float, radius: float) -> float:
-    """ε2 of Eq. 6 tied to Eq. 5 (``hcg.eps2=null``, the default): ``1 / (L·ε1)``. With F =
-    1 / max_i |Q'(x) − Q'(x_i)| a state is then unfamiliar when some neighbour's value differs
-    by at least L·ε1, more than Eq. 5 allows any neighbour inside the radius ε1.
+    """ε2 of Eq. 6 tied to Eq. 5 (``hcg.eps2=null``, the default): ``1 / (L·ε1)``
+    (:func:`torchrl_hcg.objectives.bounds.tied_eps2`), refusing ``L·ε1 = 0`` with the config
+    fields named.
 
     Raises:
         ValueError: for ``L·ε1 = 0`` (no finite ε2; give ``hcg.eps2``).
@@ -556,16 +557,14 @@ def tied_eps2(lipschitz: float, radius: float) -> float:
     Examples:
         >>> tied_eps2(5.0, 1.0)
         0.2
-        >>> tied_eps2(5.0, float("inf"))
-        0.0
     """
-    span = float(lipschitz) * float(radius)
-    if span == 0:
+    try:
+        return bounds.tied_eps2(lipschitz, radius)
+    except ValueError:
         raise ValueError(
             f"Config field hcg.eps2=null ties eps2 to 1/(L*eps1), undefined for hcg.lipschitz={lipschitz} and "
             f"hcg.radius={radius}; set hcg.eps2 to a number."
-        )
-    return 1.0 / span
+        ) from None
 
 
 @register_replay_kind("hcg")
