@@ -428,12 +428,18 @@ DAMAGES = ["truncate trainer.pt", "truncate memmap", "flip a memmap byte", "corr
 
 @pytest.mark.parametrize("kind", DAMAGES)
 def test_a_damaged_checkpoint_falls_back_to_the_previous_generation(run, kind):
-    latest = CheckpointDir(run).current()
+    gen1, latest = CheckpointDir(run).generations()  # epochs 1 and 2
+    assert CheckpointDir(run).current() == latest
     _damage(kind, latest)
     with pytest.warns(RuntimeWarning, match="damaged"):
         trainer = load_run(run)
     trainer.collector.shutdown()
-    assert trainer.counters.epoch == 1
+    # the whole of generation 1 is loaded, not its counters beside generation 2's buffer or weights
+    assert trainer.counters.epoch == 1 and trainer.counters.env_steps == STEPS_PER_EPOCH
+    assert len(trainer.replay_buffer) == STEPS_PER_EPOCH
+    saved = torch.load(gen1 / "trainer.pt", weights_only=True)["loss"]
+    now = trainer.loss.state_dict()
+    assert saved.keys() == now.keys() and all(torch.equal(saved[k], now[k]) for k in saved)
 
 
 def test_every_generation_damaged_is_an_error_naming_each(run):

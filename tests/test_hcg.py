@@ -138,13 +138,41 @@ def test_validity_of_indexed_points():
     assert loss.validity(q).tolist() == [True]  # F = 2 > 0 with two neighbours
 
 
+class MLPCritic(nn.Module):
+    """Q = MLP([s, g, ag, a]): matmuls, which autocast runs in bf16."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.mlp = nn.Sequential(nn.Linear(4, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1))
+
+    def forward(self, obs, dg, ag, a):
+        return self.mlp(torch.cat([obs, dg, ag, a], -1))
+
+
 def test_bf16_neighbours_close_to_fp32():
     loss = _loss(eps2=3.0, lipschitz=2.0)
-    fp32 = loss.value_target(_batch([2.0, 1.8, 2.2]))[0]
+    keys = ["observation", "desired_goal", "achieved_goal", "action"]
+    mlp = HCGDDPGLoss(loss.actor_network, TensorDictModule(MLPCritic(), in_keys=keys, out_keys=["state_action_value"]),
+                      loss.index, gamma=GAMMA, lipschitz=2.0, eps2=3.0, action_l2=0.0)
+    g = torch.Generator().manual_seed(1)
+    pts = TensorDict({k: torch.randn(256, 1, generator=g) for k in keys}, [256])
+    fp32_pi, fp32_a = mlp.target_values(pts)
+    mlp.neighbour_dtype = torch.bfloat16
+    bf16_pi, bf16_a = mlp.target_values(pts)
+    assert bf16_pi.dtype == torch.float32  # values come back in fp32
+    # autocast acted (bf16 matmuls round differently) and stays within bf16's ~3 digits
+    assert not torch.equal(fp32_pi, bf16_pi) and not torch.equal(fp32_a, bf16_a)
+    scale = fp32_a.abs().max()
+    assert (fp32_pi - bf16_pi).abs().max() < 0.02 * scale + 0.01
+    assert (fp32_a - bf16_a).abs().max() < 0.02 * scale + 0.01
+    # the Eq. 6 target of the loss itself: the same replaced set here, values within the same tolerance
     loss.neighbour_dtype = torch.bfloat16
     loss.invalidate_cache()
-    bf16 = loss.value_target(_batch([2.0, 1.8, 2.2]))[0]
-    assert torch.allclose(fp32, bf16, atol=0.05)
+    bf16_target = loss.value_target(_batch([2.0, 1.8, 2.2]))[0]
+    loss.neighbour_dtype = torch.float32
+    loss.invalidate_cache()
+    torch.testing.assert_close(bf16_target, loss.value_target(_batch([2.0, 1.8, 2.2]))[0], atol=0.05, rtol=0)
 
 
 def test_bad_hyperparameters():

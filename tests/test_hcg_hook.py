@@ -25,7 +25,9 @@ def _cfg(hcg=None, **trainer):
 
 @pytest.mark.slow
 def test_hcg_learns_point_mass_and_reports_diagnostics():
-    trainer = build_trainer(_cfg())
+    # eps2 = 1 (the default before the tied 1/(L*eps1) = 0.2, which on this 25-step task never
+    # fires): the bound replaces targets while the task is learned
+    trainer = build_trainer(_cfg(hcg={"eps2": 1.0}))
     history = trainer.train()
     last = history[-1]
     assert history[0]["eval/success_rate"] < 0.5
@@ -36,8 +38,12 @@ def test_hcg_learns_point_mass_and_reports_diagnostics():
     for key in ("hcg/entropy_p_he", "hcg/entropy_p_skewed", "hcg/gmm_spread", "hcg/valid_fraction",
                 "train/hcg/replaced_fraction", "train/hcg/mean_F", "train/hcg/bound_gap", "train/relabel_fraction"):
         assert key in last, key
-    assert 0.0 <= last["train/hcg/replaced_fraction"] <= 1.0
     assert last["train/hcg/neighbour_fraction"] > 0.5  # most next states have indexed neighbours
+    # HCG's own parts acted (plain HER also learns this task): the curriculum was refitted every
+    # curriculum_every = 5 cycles of the 50, and the bound replaced some targets on the way
+    assert hook.sampler.curriculum.num_updates == 50 // 5
+    assert max(h["train/hcg/replaced_fraction"] for h in history) > 0.0
+    assert last["hcg/entropy_p_skewed"] != last["hcg/entropy_p_ve"]  # the skew moved the weights
 
 
 def test_ablation_switches():

@@ -148,6 +148,10 @@ def test_alpha_zero_keeps_p_ve():
     rb.sample(2048)
     _fit(sampler, index)
     assert torch.allclose(sampler.curriculum.cluster_weights, sampler.curriculum.p_ve)
+    # p_ve is the cluster histogram of the points it was fitted on (here every indexed point)
+    counts = torch.bincount(index.index.cluster_of_points, minlength=2).double()
+    torch.testing.assert_close(sampler.curriculum.p_ve.double(), counts / index.num_points)
+    assert 0 < counts.min()  # both clusters occupied: the check is not the trivial [1, 0]
 
 
 def test_seeded_and_checkpointed_sampler_is_deterministic(tmp_path):

@@ -146,8 +146,12 @@ def test_updater_without_loss_or_sampler():
     with pytest.raises(RuntimeError, match="no replay buffer"):
         bare.rebuild()
     bare.bind(rb)
-    bare.after_update()
+    fits, version = sampler.curriculum.num_updates, index.version
+    for _ in range(bare.curriculum_every):
+        bare.after_update()
+    assert sampler.curriculum.num_updates == fits  # no sampler: it never fits a curriculum
     bare.rebuild()
+    assert index.version == version + 1
     with pytest.raises(ValueError, match="needs an index"):
         HCGUpdater(None)
 

@@ -42,6 +42,14 @@ def test_reward_equals_compute_reward():
     td = env.rollout(env.horizon)
     r = env.compute_reward(td["next", "achieved_goal"], td["next", "desired_goal"])
     assert torch.equal(r, td["next", "reward"])
+    # and the step's reward is the sparse rule itself, -1 unless within the tolerance (0.05)
+    d = (td["next", "achieved_goal"] - td["next", "desired_goal"]).double().norm(dim=-1, keepdim=True)
+    assert torch.equal(td["next", "reward"], -(d > env.tolerance).float())
+    # hand values at the boundary
+    goal = torch.zeros(3, 2)
+    ag = torch.tensor([[0.049, 0.0], [0.0, 0.051], [0.03, 0.04]])  # distances 0.049, 0.051, 0.05
+    assert env.tolerance == 0.05
+    assert env.compute_reward(ag, goal).squeeze(-1).tolist() == [0.0, -1.0, 0.0]
 
 
 def test_dynamics():

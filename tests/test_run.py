@@ -73,8 +73,16 @@ def test_load_run_restores_an_hcg_run_with_its_index(tmp_path):
         assert saved["counters"]["env_steps"] == trainer.counters.env_steps
         hook = next(h for h in trainer.hooks if hasattr(h, "rebuild"))
         assert not hook.index.is_empty  # rebuilt from the restored buffer: the bound can be evaluated now
-        value, info = trainer.loss.next_state_value(trainer.replay_buffer.sample())
-        assert value.shape == (16,) and 0.0 <= float(info["hcg/neighbour_fraction"]) <= 1.0
+        # the same index the trained run held: its points and their payload
+        old = next(h for h in trained.hooks if hasattr(h, "rebuild")).index.index
+        assert torch.equal(hook.index.index.states, old.states)
+        assert all(torch.equal(hook.index.index.payload[k], old.payload[k]) for k in old.payload.keys())
+        # and so the same Eq. 6 next-state values of one batch, bit for bit
+        batch = trainer.replay_buffer.sample()
+        value, info = trainer.loss.next_state_value(batch.clone())
+        trained.loss.invalidate_cache()
+        value_then, _ = trained.loss.next_state_value(batch.clone())
+        assert value.shape == (16,) and torch.equal(value, value_then)
     finally:
         trainer.collector.shutdown()
 

@@ -270,12 +270,19 @@ class HCGUpdater:
         else:  # the index is derived data: rebuild it from the restored buffer at the next extend
             self.episodes_since = self.rebuild_every
 
-    def _restore_index(self) -> None:
+    def _restore_index(self) -> bool:
         if self._pending_index is None or self.replay_buffer is None:
-            return
+            return False
         state, self._pending_index = self._pending_index, None
         self.index.load_state_dict(state, self.replay_buffer)
         self._invalidate()
+        return True
+
+    def restore_or_rebuild(self) -> None:
+        """The index now: the one a loaded state describes (rebuilt from the rows its last
+        build read, as a resume does), else a fresh build from the buffer."""
+        if not self._restore_index():
+            self.rebuild()
 
     def __repr__(self) -> str:
         return (

@@ -105,10 +105,11 @@ class HCGHook:
         self.updater.after_extend(episodes)
 
     def rebuild(self, trainer: GoalDDPGTrainer) -> None:
-        """Rebuilds the neighbour index and its clusters from the trainer's buffer now
-        (after a reload, the index is derived data that is not checkpointed)."""
+        """Makes the neighbour index and its clusters current from the trainer's buffer now:
+        after a reload, the index the run held at its checkpoint (rebuilt from the rows its
+        last build read, :meth:`HCGUpdater.restore_or_rebuild`), else a fresh build."""
         self.updater.bind(trainer.replay_buffer)
-        self.updater.rebuild()
+        self.updater.restore_or_rebuild()
 
     def after_cycle(self, trainer: GoalDDPGTrainer) -> None:
         self.updater.after_update()

@@ -423,7 +423,9 @@ def load_run(
     unpickled: a run folder received from someone else can be opened (its checkpoint is
     read as JSON, memmaps and ``weights_only`` tensors, its manifest checked). With
     ``rebuild_index``, hooks that hold derived data (the HCG neighbour index) rebuild it
-    from the restored buffer, so the loss's bound can be evaluated at once. Call
+    from the restored buffer, so the loss's bound can be evaluated at once: the index the
+    run held at its checkpoint (from the rows its last build read, as a resume does), or a
+    fresh build for a checkpoint without that record. Call
     ``trainer.collector.shutdown()`` when done.
 
     Raises:
