@@ -76,7 +76,7 @@ def test_load_run_restores_an_hcg_run_with_its_index(tmp_path):
         # the same index the trained run held: its points and their payload
         old = next(h for h in trained.hooks if hasattr(h, "rebuild")).index.index
         assert torch.equal(hook.index.index.states, old.states)
-        assert all(torch.equal(hook.index.index.payload[k], old.payload[k]) for k in old.payload.keys())
+        assert all(torch.equal(hook.index.index.payload[k], old.payload[k]) for k in old.payload.keys())  # noqa: SIM118 (iterating a TensorDict walks its batch)
         # and so the same Eq. 6 next-state values of one batch, bit for bit
         batch = trainer.replay_buffer.sample()
         value, info = trainer.loss.next_state_value(batch.clone())
