@@ -37,6 +37,7 @@ def hcg_run(tmp_path_factory):
 def test_bound_terms_are_what_the_loss_uses(hcg_run):
     trainer = load_run(hcg_run)
     try:
+        trainer.loss.eps2 = 1e9  # every state with differing neighbours is unfamiliar: both cases occur
         td = trainer.replay_buffer.sample()
         terms = trainer.loss.bound_terms(td)
         value, info = trainer.loss.next_state_value(td)
@@ -44,6 +45,8 @@ def test_bound_terms_are_what_the_loss_uses(hcg_run):
         assert float(terms["replaced"].float().mean()) == pytest.approx(float(info["hcg/replaced_fraction"]))
         # a replaced value is Eq. 6's bound, any other is the usual target
         rep = terms["replaced"]
+        assert bool(rep.any()) and bool((~rep).any()), rep.float().mean()
+        assert bool((rep == (terms["has_neighbours"] & torch.isfinite(terms["F"]))).all())
         assert torch.equal(value[~rep], terms["q_policy"][~rep])
         assert torch.equal(value[rep], terms["bound"][rep])
     finally:
