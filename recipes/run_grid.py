@@ -8,7 +8,10 @@
 Each run lands in ROOT/<task>/<method>/seed<k> (metrics.csv, metrics.jsonl, config.yaml,
 checkpoint/). Run the same command again after an interruption: finished runs are
 skipped and interrupted ones resume from their last checkpoint. Everything after ``--``
-is passed to every run as hydra overrides. ``--jobs`` defaults to the number of cores.
+is passed to every run as hydra overrides. ``--jobs`` defaults to as many runs as fit on
+the usable cores without oversubscription (a run keeps its learner's ``threads`` busy in the
+synchronous loop, plus its env workers with ``env.collection=overlap``: ``scale=paper``, one
+run on 2 cores); a larger ``--jobs`` is warned about.
 ``--export DEST`` copies the finished runs' small files (no checkpoints) into DEST, a
 folder to commit that plot_results.py reads like ROOT (``--unfinished``: runs in progress
 too, with PROGRESS.json; ``--note TEXT``: stored in each DONE.json / PROGRESS.json). ``--vary KEY=V1,V2`` adds
@@ -24,11 +27,53 @@ import os
 import sys
 from pathlib import Path
 
-from torchrl_hcg.utils.grid import ORDERS, applies_to, export_runs, grid_status, parse_vary, plan_grid, run_grid
+from torchrl_hcg.utils.grid import (
+    ORDERS,
+    applies_to,
+    auto_jobs,
+    busy_cores,
+    export_runs,
+    grid_status,
+    parse_vary,
+    plan_grid,
+    run_grid,
+)
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
 from torchrl_hcg.utils.signals import exit_on_termination
 
 RECIPE = Path(__file__).resolve().parent / "ddpg_hcg.py"
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _jobs(jobs: int | None, overrides: list[str]) -> int:
+    """``--jobs``, or as many runs as fit on the usable cores; warns when the given number
+    oversubscribes them (the runs then slow each other down more than they gain)."""
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_hcg.trainers.config import register_configs
+
+    register_configs()  # the recipe's schema (ddpg_hcg_schema)
+    with initialize_config_dir(config_dir=str(RECIPE.parent / "config"), version_base=None):
+        cfg = compose("ddpg_hcg", overrides=list(overrides))
+    per_run = busy_cores(int(cfg.threads), int(cfg.env.num_workers), str(cfg.env.collection))
+    cores = _usable_cores()
+    fit = auto_jobs(cores, per_run)
+    if jobs is None:
+        logging.info("--jobs %d: %d usable cores, each run keeps %d busy (threads=%s, env.num_workers=%s, %s)",
+                     fit, cores, per_run, cfg.threads, cfg.env.num_workers, cfg.env.collection)
+        return fit
+    if jobs * per_run > cores:
+        logging.warning("--jobs %d x %d busy cores a run (threads=%s, env.num_workers=%s) on %d usable cores: the runs "
+                        "will slow each other (two paper-scale runs on 2 cores kept 28 of 60 solo-minutes an hour, "
+                        "docs/lab-notes.md 9); --jobs %d fits", jobs, per_run, cfg.threads, cfg.env.num_workers,
+                        cores, fit)
+    return jobs
 
 
 def main(argv=None) -> int:
@@ -37,7 +82,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", nargs="+", default=["FetchPush-v4"])
     ap.add_argument("--methods", nargs="+", default=["her", "hcg"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--jobs", type=int, default=None,
+                    help="runs at a time (default: as many as fit on the usable cores without oversubscription, "
+                         "from the runs' threads and env workers)")
     ap.add_argument("--vary", nargs="*", default=[], metavar="KEY=V1,V2", help="one-at-a-time ablation values")
     ap.add_argument("--order", default=ORDERS[0], choices=ORDERS,
                     help="seeds: every method at seed 0 first, then seed 1, ... (a stopped grid stays comparable)")
@@ -61,14 +108,17 @@ def main(argv=None) -> int:
     except ValueError as err:
         ap.error(str(err))
     runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order)
+    if args.jobs is not None and args.jobs < 1:
+        ap.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.status:
-        print("\n".join(grid_status(runs, jobs=args.jobs)))
+        print("\n".join(grid_status(runs, jobs=_jobs(args.jobs, args.overrides))))
         return 0
     if args.export:
         written = export_runs(runs, args.export, unfinished=args.unfinished, note=args.note)
         which = "finished or started" if args.unfinished else "the finished ones"
         logging.info("exported %d of %d runs (%s) to %s", len(written), len(runs), which, args.export)
         return 0
+    args.jobs = _jobs(args.jobs, args.overrides)
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))
     with exit_on_termination():  # kill/SIGTERM stops the running runs too (each keeps its last checkpoint)

@@ -205,3 +205,22 @@ def test_export_of_unfinished_runs_with_progress_and_note(tmp_path, monkeypatch)
     (out,) = export_runs(runs, dest, unfinished=True, note="tag paper-23")
     assert sorted(p.name for p in out.iterdir()) == ["DONE.json", "config.yaml", "metrics.jsonl"]
     assert json.loads((out / "DONE.json").read_text()) == {"command": ["x"], "seconds": 2.0, "note": "tag paper-23"}
+
+
+def test_jobs_default_to_what_fits_and_oversubscription_is_warned(tmp_path):
+    from torchrl_hcg.utils.grid import auto_jobs, busy_cores
+
+    # scale=paper: a 2-thread learner; on 2 cores one run at a time, on 16 eight
+    assert busy_cores(2, 2) == 2 and auto_jobs(2, 2) == 1 and auto_jobs(16, 2) == 8
+    assert busy_cores(1, 2, "overlap") == 3  # the workers step beside the learner
+    script = [sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path), "--tasks",
+              "PointMassGoal-v0", "--methods", "her", "--seeds", "0", "--status"]
+    cores = len(os.sched_getaffinity(0))
+    out = subprocess.run([*script, "--", "threads=2"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"--jobs {max(1, cores // 2)}: {cores} usable cores, each run keeps 2 busy" in out.stderr
+    out = subprocess.run([*script, "--jobs", str(cores), "--", "threads=2"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and "will slow each other" in out.stderr, out.stderr[-2000:]
+    bad = subprocess.run([*script, "--jobs", "0"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "--jobs must be >= 1, got 0" in bad.stderr

@@ -134,6 +134,32 @@ def plan_grid(
     ]
 
 
+def busy_cores(threads: int, num_workers: int, collection: str = "sync") -> int:
+    """The cores one training run keeps busy most of the time: in the synchronous loop the
+    learner's ``threads`` (its updates dominate; the env workers step while it waits);
+    ``overlap`` runs the workers beside the learner, so their processes add up.
+
+    Examples:
+        >>> busy_cores(2, 2), busy_cores(1, 2), busy_cores(2, 2, "overlap"), busy_cores(1, 1, "overlap")
+        (2, 1, 4, 2)
+    """
+    if collection == "overlap":
+        return int(threads) + max(int(num_workers), 1)
+    return max(int(threads), 1)
+
+
+def auto_jobs(cores: int, per_run: int) -> int:
+    """How many runs of ``per_run`` busy cores fit on ``cores`` without oversubscription
+    (at least one). Two paper-scale runs (2 learner threads, 2 env workers) on 2 cores kept
+    28 of 60 solo-minutes an hour (docs/lab-notes.md §9), so a grid runs no more than fit.
+
+    Examples:
+        >>> auto_jobs(2, 2), auto_jobs(16, 2), auto_jobs(2, 4)
+        (1, 8, 1)
+    """
+    return max(1, int(cores) // max(1, int(per_run)))
+
+
 def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
     """One line per run: ``done``, ``partial`` (a checkpoint to resume from), ``started``
     (a folder, no checkpoint yet) or ``todo``, with its last logged env steps, evaluation
