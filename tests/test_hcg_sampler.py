@@ -426,12 +426,19 @@ def test_pool_logs_entropies_and_sources_and_checkpoints(tmp_path):
     rb.sample()
     _fit(sampler, index)
     rb.sample()
+    counts = sampler.hindsight_counts.double()  # what the update reads, before it resets them
+    sources = dict(sampler.source_fractions)
     stats = _fit(sampler, index)
     for key in ("entropy_p_he", "entropy_p_ve", "entropy_p_skewed"):
         assert 0 <= stats[f"hcg/{key}"] <= math.log(2) + 1e-6
-    fractions = [stats[f"hcg/pool_{name}_fraction"] for name in ("original", "future", "stored_desired",
-                                                                  "stored_achieved")]
-    assert abs(sum(fractions) - 1) < 1e-9
+    # p_he is the drawn rows' cluster histogram with the pseudo-count 1 (he_smoothing), by hand
+    p_he = (counts + 1) / (counts.sum() + 2)
+    assert stats["hcg/entropy_p_he"] == pytest.approx(float(-(p_he * p_he.log()).sum()), rel=1e-6)
+    assert 0 < counts.min()  # both clusters drawn: not the trivial histogram
+    fractions = {name: stats[f"hcg/pool_{name}_fraction"] for name in ("original", "future", "stored_desired",
+                                                                        "stored_achieved")}
+    assert abs(sum(fractions.values()) - 1) < 1e-9
+    assert fractions == pytest.approx(sources)  # the logged shares are the sources of the rows drawn
     assert sampler.source_fractions == {}  # reset by the update
     rb.sample()
     sampler.dumps(tmp_path)
