@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 from pathlib import Path
 
@@ -39,16 +38,10 @@ from torchrl_hcg.utils.grid import (
     run_grid,
 )
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
+from torchrl_hcg.utils.provenance import cpu_info
 from torchrl_hcg.utils.signals import exit_on_termination
 
 RECIPE = Path(__file__).resolve().parent / "ddpg_hcg.py"
-
-
-def _usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def _jobs(jobs: int | None, overrides: list[str]) -> int:
@@ -62,7 +55,7 @@ def _jobs(jobs: int | None, overrides: list[str]) -> int:
     with initialize_config_dir(config_dir=str(RECIPE.parent / "config"), version_base=None):
         cfg = compose("ddpg_hcg", overrides=list(overrides))
     per_run = busy_cores(int(cfg.threads), int(cfg.env.num_workers), str(cfg.env.collection))
-    cores = _usable_cores()
+    cores = cpu_info()["usable_cores"]
     fit = auto_jobs(cores, per_run)
     if jobs is None:
         logging.info("--jobs %d: %d usable cores, each run keeps %d busy (threads=%s, env.num_workers=%s, %s)",

@@ -4,10 +4,12 @@ A run folder keeps one line of :data:`PROVENANCE` per process that trained it (t
 start and every resume, :func:`record_segment`), so a curve that spans sessions still says
 which commit, which CPU (fp32 kernels, and so floats, differ between AVX2 and AVX-512
 machines) and which library versions made each part of it, and a resume on other code is
-logged as a warning. The benchmarks print the same :func:`machine_info` next to their ratios.
+logged as a warning. ``benchmarks/throughput.py`` prints the same :func:`machine_info` next
+to its ratios, the other benchmarks :func:`cpu_info`'s model.
 
-Nothing here holds an absolute path of the machine: a run folder exported to ``docs/runs/``
-carries its provenance as is.
+The records hold no path of the machine except what the command line held (``argv``);
+:func:`torchrl_hcg.utils.grid.export_runs` makes those relative when a run goes to
+``docs/runs/``.
 """
 from __future__ import annotations
 
