@@ -98,17 +98,20 @@ def _run(cfg):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_device_cpu_is_the_run_without_the_field(kind):
-    """``device=cpu`` set explicitly gives the run of a config without the field bit for bit:
-    every parameter, every logged number and every stored step. (The default is ``cpu``, so
-    both go through the same device handling; these runs, with 1 and 2 env workers, were also
-    compared once with the code before the device handling existed: equal.)"""
+def test_device_defaults_to_cpu_and_a_cpu_run_is_reproducible(kind):
+    """A config without ``device`` resolves to the cpu, and the run it builds is reproduced
+    bit for bit by ``device=cpu`` set explicitly: every parameter, every logged number and
+    every stored step (so the device handling adds no hidden state or randomness; the two
+    runs are independent builds). What this cannot show, that the
+    cpu path equals the code before the device handling existed, was checked once by hand
+    when it was added (equal); ``test_equivalence.py`` pins today's runs against HER."""
     without = _cfg(kind)
+    assert validate_config(without).device == "cpu"
     p0, h0, s0 = _run(without)
     p1, h1, s1 = _run(_cfg(kind, device="cpu"))
     assert p0.keys() == p1.keys() and all(torch.equal(p0[k], p1[k]) for k in p0)
-    assert h0 == h1
-    assert (s0 == s1).all()
+    assert len(h0) == 1 and h0 == h1
+    assert s0.shape == s1.shape and (s0 == s1).all()
 
 
 @no_cuda

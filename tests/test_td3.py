@@ -103,6 +103,23 @@ def test_td3_uses_the_eq6_target():
     assert torch.allclose(terms["value"][replaced], terms["bound"][replaced])
     assert "td_error" in batch  # TD3's priorities, for a PrioritizedSampler
 
+    # the bound recomputed here, from the index's raw neighbours and TD3's own target twin critics:
+    # max_i [min_j Q'_j(s^i, g^i, a^i) - L d_i] over valid neighbours (Eq. 6's second case)
+    nb = run.index.query(batch["next"], gather=True)
+    mask, dist = nb["mask"], nb["distance"]
+    points = nb.select(*run.loss.qvalue_network.in_keys, strict=False)
+    critic, params = run.loss.qvalue_network, run.loss.target_qvalue_network_params
+    with torch.no_grad():
+        twins = []
+        for j in range(params.shape[0]):
+            with params[j].to_module(critic):
+                twins.append(critic(points.reshape(-1).copy())["state_action_value"].reshape(mask.shape))
+        q_a = torch.stack(twins).amin(0)
+    by_hand = (q_a - run.estimator.lipschitz * dist).masked_fill(~mask, float("-inf")).amax(-1)
+    assert params.shape[0] == 2 and torch.equal(mask.any(-1), terms["has_neighbours"])
+    assert torch.allclose(by_hand[replaced], terms["bound"][replaced], atol=1e-5)
+    assert torch.isinf(terms["bound"][~terms["has_neighbours"]]).all()
+
 
 @pytest.mark.slow
 def test_td3_with_the_eq6_target_learns_point_mass():
