@@ -101,6 +101,22 @@ def _f(default: Any = dataclasses.MISSING, *, factory: Any = None, choices: tupl
 
 @dataclass
 class EnvConfig:
+    """The task and how it is collected (``env.*``): a gymnasium-robotics goal task or
+    ``PointMassGoal-v0``, env worker processes (more than one: a ``MultiSyncCollector``), envs
+    per worker, ``collection`` (``sync``, or ``overlap``: the next cycle collected while the
+    learner trains) and the collectors' backend.
+
+    Example:
+        >>> cfg = merge_config({"env": {"name": "FetchPush-v4", "num_workers": 2}})
+        >>> cfg.env.name, cfg.env.num_workers, cfg.env.collection
+        ('FetchPush-v4', 2, 'sync')
+        >>> try:
+        ...     merge_config({"env": {"num_workers": 0}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field env.num_workers=0 is not allowed; expected a number >= 1.
+    """
+
     name: str = "FetchReach-v4"  # a gymnasium-robotics goal task or PointMassGoal-v0
     num_workers: int = _f(1, ge=1)  # env worker processes; > 1 uses MultiSyncCollector
     # envs stepped together in each worker, one policy call per step for all (a batched GoalGymEnv);
@@ -121,6 +137,21 @@ class EnvConfig:
 
 @dataclass
 class ReplayConfig:
+    """The replay buffer and its relabelling (``replay.*``): the sampler ``kind`` (``hcg``,
+    ``her``, ``ebp``, ``cher`` or a registered one), HER's strategy and ``replay_k`` (relabel
+    probability ``1 - 1/(1 + k)``), mrl's share of stored desired goals, size and storage.
+
+    Example:
+        >>> cfg = merge_config({"replay": {"kind": "her", "replay_k": 1}})
+        >>> cfg.replay.kind, cfg.replay.replay_k, cfg.replay.size
+        ('her', 1.0, 1000000)
+        >>> try:
+        ...     merge_config({"replay": {"storage": "disk"}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field replay.storage='disk' is unknown; expected one of ['tensor', 'memmap'].
+    """
+
     kind: str = "hcg"  # hcg | her | ebp | cher, or a kind added with register_replay_kind (everything else equal)
     strategy: str = _f("future", choices=STRATEGIES)
     replay_k: float = _f(4.0, ge=0)  # relabel probability 1 - 1/(1+k) = 0.8; 1: the paper's 1:1
@@ -133,6 +164,19 @@ class ReplayConfig:
 
 @dataclass
 class ModelConfig:
+    """The actor's and critic's networks and the input normaliser (``model.*``): hidden
+    widths, goal inputs (absolute, relative or both), the normaliser's ``eps`` and clip, LayerNorm.
+
+    Example:
+        >>> merge_config({}).model.hidden
+        [256, 256, 256]
+        >>> try:
+        ...     merge_config({"model": {"hidden": [256, 0]}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field model.hidden=[256, 0] is not allowed; expected a list of items each a number >= 1.
+    """
+
     hidden: list[int] = _f(factory=lambda: [256, 256, 256], ge=1, each=True)
     goal_input: str = _f("absolute", choices=GOAL_INPUTS)
     norm_eps: float = _f(0.01, gt=0)
@@ -143,6 +187,21 @@ class ModelConfig:
 
 @dataclass
 class OptimConfig:
+    """The update (``optim.*``): learning rates, polyak, γ (``null``: ``1 - 1/T``), target
+    clipping, matmul precision (``fp32``, ``bf16``, ``auto`` by CPU), fused Adam, compile and
+    block sampling.
+
+    Example:
+        >>> cfg = merge_config({"optim": {"precision": "bf16"}})
+        >>> cfg.optim.precision, cfg.optim.polyak, cfg.optim.gamma
+        ('bf16', 0.95, None)
+        >>> try:
+        ...     merge_config({"optim": {"polyak": 1.0}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field optim.polyak=1.0 is not allowed; expected a number >= 0 and < 1.
+    """
+
     actor_lr: float = _f(0.001, gt=0)
     critic_lr: float = _f(0.001, gt=0)
     polyak: float = _f(0.95, ge=0, lt=1)
@@ -160,13 +219,38 @@ class OptimConfig:
 
 @dataclass
 class ExploreConfig:
+    """Exploration of the training episodes (``explore.*``): Gaussian action noise and the
+    probability of a uniformly random action (baselines' ``noise_eps`` and ``random_eps``).
+
+    Example:
+        >>> cfg = merge_config({})
+        >>> cfg.explore.noise_eps, cfg.explore.random_eps
+        (0.2, 0.3)
+        >>> try:
+        ...     merge_config({"explore": {"random_eps": 1.5}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field explore.random_eps=1.5 is not allowed; expected a number >= 0 and <= 1.
+    """
+
     noise_eps: float = _f(0.2, ge=0)
     random_eps: float = _f(0.3, ge=0, le=1)
 
 
 @dataclass
 class HCGConfig:
-    """HCG (``replay.kind=hcg``); every choice is explained in ``docs/method.md``."""
+    """HCG (``replay.kind=hcg``); every choice is explained in ``docs/method.md``.
+
+    Example:
+        >>> cfg = merge_config({"hcg": {"bound_mode": "max", "min_neighbours": 3}})
+        >>> cfg.hcg.bound_mode, cfg.hcg.min_neighbours, cfg.hcg.eps2, cfg.hcg.num_clusters
+        ('max', 3, None, 64)
+        >>> try:
+        ...     merge_config({"hcg": {"max_index_points": "some"}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field hcg.max_index_points='some' is not allowed; expected a number >= 1 or 'all'.
+    """
 
     curriculum: bool = True  # ablation switch: false = HER future goals (no GMM curriculum)
     lower_bound: bool = True  # ablation switch: false = the usual DDPG target (F still logged)
@@ -216,7 +300,18 @@ class HCGConfig:
 
 @dataclass
 class EbpConfig:
-    """HER with Energy-Based Prioritization (``replay.kind=ebp``; Fetch object and Hand tasks)."""
+    """HER with Energy-Based Prioritization (``replay.kind=ebp``; Fetch object and Hand tasks).
+
+    Example:
+        >>> cfg = merge_config({"replay": {"kind": "ebp"}})
+        >>> cfg.ebp.clip_energy, cfg.ebp.temperature, cfg.ebp.energy
+        (0.5, 1.0, 'trajectory')
+        >>> try:
+        ...     merge_config({"ebp": {"energy": "kinetic"}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field ebp.energy='kinetic' is unknown; expected one of ['trajectory', 'constant'].
+    """
 
     clip_energy: float | None = _f(0.5, ge=0)  # upper clip of each transition energy; null: none
     temperature: float = _f(1.0, ge=0)  # episodes drawn with p ~ E^(1/(temperature + 0.01))
@@ -226,7 +321,18 @@ class EbpConfig:
 
 @dataclass
 class CherConfig:
-    """Curriculum-guided HER (``replay.kind=cher``); defaults follow the CHER code (128 -> 64)."""
+    """Curriculum-guided HER (``replay.kind=cher``); defaults follow the CHER code (128 -> 64).
+
+    Example:
+        >>> cfg = merge_config({"replay": {"kind": "cher"}, "cher": {"lambda_reset": "epoch"}})
+        >>> cfg.cher.num_candidates, cfg.cher.num_selected, cfg.cher.lambda_reset
+        (128, 64, 'epoch')
+        >>> try:
+        ...     merge_config({"cher": {"lambda_reset": "cycle"}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field cher.lambda_reset='cycle' is unknown; expected one of ['never', 'epoch'].
+    """
 
     num_candidates: int = _f(128, ge=1)
     num_selected: int = _f(64, ge=1)
@@ -245,6 +351,21 @@ class CherConfig:
 
 @dataclass
 class TrainerConfig:
+    """The loop (``trainer.*``): epochs of ``cycles_per_epoch`` cycles, each collecting
+    ``episodes_per_cycle`` episodes and running ``updates_per_cycle`` updates of
+    ``batch_size``; the evaluation's episodes, envs and seed; checkpoints every N epochs.
+
+    Example:
+        >>> cfg = merge_config({"trainer": {"epochs": 10, "test_episodes": 200}})
+        >>> cfg.trainer.epochs, cfg.trainer.cycles_per_epoch, cfg.trainer.test_episodes
+        (10, 50, 200)
+        >>> try:
+        ...     merge_config({"trainer": {"batch_size": 0}})
+        ... except ValueError as err:
+        ...     print(err)
+        Config field trainer.batch_size=0 is not allowed; expected a number >= 1.
+    """
+
     epochs: int = _f(50, ge=1)
     cycles_per_epoch: int = _f(50, ge=1)
     episodes_per_cycle: int = _f(2, ge=1)
@@ -261,6 +382,20 @@ class TrainerConfig:
 
 @dataclass
 class LoggerConfig:
+    """Where the metrics go (``logger.*``): the backends (CSV/JSON always written in the run
+    folder; wandb offline by default), the wandb project, the run folder and the progress bar.
+
+    Example:
+        >>> cfg = merge_config({})
+        >>> list(cfg.logger.backends), cfg.logger.wandb_mode
+        (['csv', 'wandb'], 'offline')
+        >>> try:
+        ...     merge_config({"logger": {"wandb_mode": "shared"}})
+        ... except ValueError as err:
+        ...     print(str(err).split(";")[0])
+        Config field logger.wandb_mode='shared' is unknown
+    """
+
     backends: list[str] = _f(factory=lambda: ["csv", "wandb"], choices=BACKENDS, each=True)
     wandb_mode: str = _f("offline", choices=WANDB_MODES)  # offline (no account; `wandb sync` later) | online | disabled
     project: str = "torchrl-hcg"
@@ -270,7 +405,13 @@ class LoggerConfig:
 
 @dataclass
 class RecipeConfig:
-    """The whole config of ``recipes/ddpg_hcg.py`` and :func:`~torchrl_hcg.trainers.build_trainer`."""
+    """The whole config of ``recipes/ddpg_hcg.py`` and :func:`~torchrl_hcg.trainers.build_trainer`.
+
+    Example:
+        >>> cfg = merge_config(RecipeConfig(seed=3))
+        >>> cfg.seed, cfg.device, cfg.replay.kind, cfg.env.name
+        (3, 'cpu', 'hcg', 'FetchReach-v4')
+    """
 
     seed: int = 0
     # the learner's device: cpu | auto (cuda if available) | cuda | cuda:N; the envs stay on the cpu
