@@ -14,7 +14,9 @@ synchronous loop, plus its env workers with ``env.collection=overlap``: ``scale=
 run on 2 cores); a larger ``--jobs`` is warned about.
 ``--export DEST`` copies the finished runs' small files (no checkpoints) into DEST, a
 folder to commit that plot_results.py reads like ROOT (``--unfinished``: runs in progress
-too, with PROGRESS.json; ``--note TEXT``: stored in each DONE.json / PROGRESS.json). ``--vary KEY=V1,V2`` adds
+too, with PROGRESS.json; ``--note TEXT``: stored in each DONE.json / PROGRESS.json).
+``--finish-within MINUTES`` starts only the runs estimated (from the finished runs under
+ROOT) to end within MINUTES of the grid's start; the others are deferred. ``--vary KEY=V1,V2`` adds
 one-at-a-time ablation runs (Figure 3) in ROOT/<task>/<method>,KEY=V/seed<k>. At the end
 the script writes Figure 2 (and Figure 3 with ``--vary``) into ROOT and logs them to an
 offline wandb run in ROOT/figures.
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 from pathlib import Path
 
 from torchrl_hcg.utils.grid import (
@@ -31,7 +34,9 @@ from torchrl_hcg.utils.grid import (
     applies_to,
     auto_jobs,
     busy_cores,
+    estimate_minutes_left,
     export_runs,
+    finished_runs,
     grid_status,
     parse_vary,
     plan_grid,
@@ -90,6 +95,10 @@ def main(argv=None) -> int:
     ap.add_argument("--unfinished", action="store_true",
                     help="with --export: also export runs that have logged an epoch, with PROGRESS.json")
     ap.add_argument("--note", default=None, help="with --export: a note stored in each DONE.json / PROGRESS.json")
+    ap.add_argument("--finish-within", type=float, default=None, metavar="MINUTES",
+                    help="start a run only if it is estimated to finish within MINUTES of the grid's start (from "
+                         "the finished runs under ROOT, as --status estimates); others are deferred, not started. "
+                         "For a machine taken back at a known time, where a run cut short loses its work")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
@@ -104,21 +113,30 @@ def main(argv=None) -> int:
     if args.jobs is not None and args.jobs < 1:
         ap.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.status:
-        print("\n".join(grid_status(runs, jobs=_jobs(args.jobs, args.overrides))))
+        print("\n".join(grid_status(runs, jobs=_jobs(args.jobs, args.overrides), references=finished_runs(args.root))))
         return 0
     if args.export:
         written = export_runs(runs, args.export, unfinished=args.unfinished, note=args.note)
         which = "finished or started" if args.unfinished else "the finished ones"
         logging.info("exported %d of %d runs (%s) to %s", len(written), len(runs), which, args.export)
         return 0
+    if args.finish_within is not None and args.finish_within <= 0:
+        ap.error(f"--finish-within must be > 0 minutes, got {args.finish_within:g}")
     args.jobs = _jobs(args.jobs, args.overrides)
+    deadline = None if args.finish_within is None else time.time() + 60 * args.finish_within
+
+    def estimate(run):
+        return estimate_minutes_left([run], finished_runs(args.root))[0][0]
+
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))
     with exit_on_termination():  # kill/SIGTERM stops the running runs too (each keeps its last checkpoint)
         result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs,
-                          grid_command=["python", "recipes/run_grid.py", *(sys.argv[1:] if argv is None else argv)])
-    logging.info("grid: %d done, %d skipped (already finished), %d failed",
-                 len(result["ok"]), len(result["skipped"]), len(result["failed"]))
+                          grid_command=["python", "recipes/run_grid.py", *(sys.argv[1:] if argv is None else argv)],
+                          deadline=deadline, estimate=estimate if deadline is not None else None)
+    logging.info("grid: %d done, %d skipped (already finished), %d failed, %d deferred (would not finish within "
+                 "--finish-within)", len(result["ok"]), len(result["skipped"]), len(result["failed"]),
+                 len(result["deferred"]))
     if not args.no_plot:
         all_runs = load_runs(args.root)
         curves = {k: v for k, v in all_runs.items() if "," not in k[1]}

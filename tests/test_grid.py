@@ -224,3 +224,68 @@ def test_jobs_default_to_what_fits_and_oversubscription_is_warned(tmp_path):
     assert out.returncode == 0 and "will slow each other" in out.stderr, out.stderr[-2000:]
     bad = subprocess.run([*script, "--jobs", "0"], capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "--jobs must be >= 1, got 0" in bad.stderr
+
+
+def test_estimate_goes_by_median_epochs_and_finished_runs_of_the_root(tmp_path):
+    from torchrl_hcg.utils.grid import estimate_minutes_left, finished_runs, grid_status
+
+    ref, run = plan_grid(tmp_path, ["T"], ["her"], [0, 1])
+    # a finished run of 4 epochs of 100 steps: 6, 30 (beside another run), 6 and 8 min -> median 7 min an epoch
+    _metrics(ref, *[{"env_steps": 100.0 * (i + 1), "time/epoch_s": 60.0 * m, "wall_time": 60.0 * sum(ms[:i + 1])}
+                    for ms in ([6, 30, 6, 8],) for i, m in enumerate(ms)])
+    (ref.run_dir / "DONE.json").write_text("{}")
+    _metrics(run, {"env_steps": 100.0, "time/epoch_s": 420.0, "wall_time": 420.0})
+    # by the median epoch: 7 min x 4 epochs = 28 min a run, 3 of 4 epochs to go = 21 min (the wall clock: 37.5)
+    assert estimate_minutes_left([ref, run]) == [(0.0, False), (pytest.approx(21.0), False)]
+    # the seed-1 grid alone sees the seed-0 run only through the root's finished runs
+    assert finished_runs(tmp_path) == [ref]
+    assert estimate_minutes_left([run]) == [(None, False)]
+    assert estimate_minutes_left([run], finished_runs(tmp_path)) == [(pytest.approx(21.0), False)]
+    assert grid_status([run], references=finished_runs(tmp_path))[1].split()[-1] == "21"
+    # a run without epoch times goes by its final wall clock (60 min for 300 steps)
+    (other,) = plan_grid(tmp_path, ["U"], ["her"], [0])
+    _metrics(other, {"env_steps": 300.0, "wall_time": 3600.0})
+    (other.run_dir / "DONE.json").write_text("{}")
+    (todo,) = plan_grid(tmp_path, ["U"], ["her"], [1])
+    assert estimate_minutes_left([todo], finished_runs(tmp_path)) == [(60.0, False)]
+
+
+def test_a_deadline_defers_the_runs_that_would_not_finish(tmp_path):
+    import time
+
+    from torchrl_hcg.utils.grid import run_grid
+
+    recipe = tmp_path / "fake_recipe.py"  # records that it ran and exits 0
+    recipe.write_text("import pathlib, sys\n"
+                      "d = [a.split('=', 1)[1] for a in sys.argv if a.startswith('logger.run_dir=')][0].strip(\"'\")\n"
+                      "pathlib.Path(d, 'ran').write_text('1')\n")
+    runs = plan_grid(tmp_path / "g", ["T"], ["her", "hcg", "ebp"], [0])
+    need = {"her": 30.0, "hcg": 130.0, "ebp": None}  # minutes; ebp: nothing to go by
+    events = []
+    result = run_grid(runs, recipe, deadline=time.time() + 60 * 60, estimate=lambda r: need[r.method],
+                      on_event=lambda what, r: events.append((what.split(" (")[0], r.method)))
+    assert [r.method for r in result["ok"]] == ["her", "ebp"]
+    assert [r.method for r in result["deferred"]] == ["hcg"]
+    hcg = runs[1]
+    assert not hcg.run_dir.exists()  # a deferred run is not touched
+    assert all((r.run_dir / "ran").exists() and r.done for r in (runs[0], runs[2]))
+    assert ("deferred", "hcg") in events
+    with pytest.raises(ValueError, match="needs estimate="):
+        run_grid(runs, recipe, deadline=time.time())
+
+
+def test_finish_within_on_the_command_line(tmp_path):
+    (ref, todo) = plan_grid(tmp_path, ["PointMassGoal-v0"], ["her"], [0, 1])
+    _metrics(ref, {"env_steps": 1000.0, "time/epoch_s": 6000.0, "wall_time": 6000.0})  # 100 min a run
+    (ref.run_dir / "DONE.json").write_text("{}")
+    script = [sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path), "--tasks",
+              "PointMassGoal-v0", "--methods", "her", "--seeds", "1", "--no-plot"]
+    out = subprocess.run([*script, "--finish-within", "30"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "deferred (about 100 min to go, 30 min before the deadline)" in out.stderr
+    assert "0 done, 0 skipped (already finished), 0 failed, 1 deferred" in out.stderr
+    assert not todo.run_dir.exists()
+    status = subprocess.run([*script, "--status"], capture_output=True, text=True, timeout=120)
+    assert status.stdout.splitlines()[1].split()[-1] == "100"  # --status goes by the root's finished runs too
+    bad = subprocess.run([*script, "--finish-within", "0"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "--finish-within must be > 0 minutes, got 0" in bad.stderr

@@ -160,17 +160,122 @@ def auto_jobs(cores: int, per_run: int) -> int:
     return max(1, int(cores) // max(1, int(per_run)))
 
 
-def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
+def finished_runs(root: str | os.PathLike) -> list[GridRun]:
+    """Every finished run (a ``DONE.json``) under ``root/<task>/<method>/seed<k>``, whatever
+    grid started it: the references :func:`estimate_minutes_left` may go by.
+
+    Examples:
+        >>> import tempfile
+        >>> root = Path(tempfile.mkdtemp())
+        >>> (root / "T" / "her" / "seed3").mkdir(parents=True)
+        >>> _ = (root / "T" / "her" / "seed3" / DONE).write_text("{}")
+        >>> [(r.task, r.method, r.seed) for r in finished_runs(root)]
+        [('T', 'her', 3)]
+    """
+    out = []
+    for done in sorted(Path(root).glob(f"*/*/seed*/{DONE}")):
+        seed = done.parent.name[len("seed"):]
+        if seed.isdigit():
+            out.append(GridRun(done.parent.parent.parent.name, done.parent.parent.name, int(seed), done.parent))
+    return out
+
+
+def _reference(rows: Sequence[Mapping]) -> tuple[float, float] | None:
+    """(minutes, env steps) of a finished run's whole length. With every epoch's
+    ``time/epoch_s`` logged the minutes are the median minutes per env step over its epochs
+    times its steps, so epochs slowed by another process beside it (or a long resume) do not
+    inflate the estimate; otherwise its final ``wall_time``."""
+    if not rows or "wall_time" not in rows[-1] or not rows[-1].get("env_steps"):
+        return None
+    steps = float(rows[-1]["env_steps"])
+    rates, prev = [], 0.0
+    for row in rows:
+        dsteps = float(row.get("env_steps", 0.0)) - prev
+        prev = float(row.get("env_steps", 0.0))
+        if "time/epoch_s" not in row or dsteps <= 0:
+            rates = []
+            break
+        rates.append(row["time/epoch_s"] / 60 / dsteps)
+    if rates:
+        rates.sort()
+        mid = len(rates) // 2
+        rate = rates[mid] if len(rates) % 2 else (rates[mid - 1] + rates[mid]) / 2
+        return rate * steps, steps
+    return rows[-1]["wall_time"] / 60, steps
+
+
+def estimate_minutes_left(runs: Sequence[GridRun], references: Sequence[GridRun] = ()
+                          ) -> list[tuple[float | None, bool]]:
+    """Per run of ``runs``: its estimated minutes left and whether the estimate comes from
+    other runs than its own task and method (``(None, False)``: nothing to go by; a finished
+    run: ``(0.0, False)``).
+
+    The estimate goes by the finished runs of the same task and method among ``runs`` and
+    ``references`` (else the method's runs on other tasks, else, for an ablation variant,
+    its base method's): their mean length in minutes (see :func:`_reference`: median epoch
+    times when logged) times the share of their mean env steps the run has still to go.
+
+    Examples:
+        >>> import tempfile
+        >>> root = tempfile.mkdtemp()
+        >>> done, todo = plan_grid(root, ["T"], ["her"], [0, 1])
+        >>> done.run_dir.mkdir(parents=True)
+        >>> rows = [{"env_steps": 100, "time/epoch_s": 600, "wall_time": 600},
+        ...         {"env_steps": 200, "time/epoch_s": 3000, "wall_time": 3600},  # beside another run
+        ...         {"env_steps": 300, "time/epoch_s": 600, "wall_time": 4200}]
+        >>> _ = (done.run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\\n" for r in rows))
+        >>> _ = (done.run_dir / DONE).write_text("{}")
+        >>> estimate_minutes_left([done, todo])  # 10 min an epoch (the median), 3 epochs to go
+        [(0.0, False), (30.0, False)]
+    """
+    last_rows = []
+    for run in runs:
+        path = run.run_dir / "metrics.jsonl"
+        last_rows.append(read_metrics(path) if path.exists() else [])
+    finished: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    seen = set()
+    for run, rows in [*zip(runs, last_rows), *((r, None) for r in references)]:
+        if not run.done or run.run_dir.resolve() in seen:
+            continue
+        seen.add(run.run_dir.resolve())
+        if rows is None:
+            path = run.run_dir / "metrics.jsonl"
+            rows = read_metrics(path) if path.exists() else []
+        ref = _reference(rows)
+        if ref is not None:
+            finished.setdefault((run.task, run.method), []).append(ref)
+
+    def on_any_task(method: str) -> list[tuple[float, float]]:
+        return [m for (_, meth), ms in finished.items() if meth == method for m in ms]
+
+    out: list[tuple[float | None, bool]] = []
+    for run, rows in zip(runs, last_rows):
+        if run.done:
+            out.append((0.0, False))
+            continue
+        same = finished.get((run.task, run.method))
+        base = run.method.split(",")[0]  # an ablation variant goes by its method's runs
+        ref = same or on_any_task(run.method) or finished.get((run.task, base)) or on_any_task(base)
+        if not ref:
+            out.append((None, False))
+            continue
+        ref_min = sum(m for m, _ in ref) / len(ref)
+        ref_steps = sum(n for _, n in ref) / len(ref)
+        steps = rows[-1].get("env_steps", 0.0) if rows else 0.0
+        out.append((ref_min * max(0.0, 1.0 - steps / ref_steps), not same))
+    return out
+
+
+def grid_status(runs: Sequence[GridRun], *, jobs: int = 1, references: Sequence[GridRun] = ()) -> list[str]:
     """One line per run: ``done``, ``partial`` (a checkpoint to resume from), ``started``
     (a folder, no checkpoint yet) or ``todo``, with its last logged env steps, evaluation
     success and wall-clock, for watching a long grid (``run_grid.py --status``).
 
-    The ``left min`` column estimates each unfinished run's remaining minutes from the
-    finished runs of the same task and method: their mean final ``wall_time`` times the
-    share of their env steps this run has still to go. It is marked ``*`` when only the
-    method's runs on other tasks (or, for an ablation variant, its base method's runs)
-    are there to go by, and ``?`` with none. A last line sums the estimate, also divided
-    by ``jobs`` runs at a time.
+    The ``left min`` column is :func:`estimate_minutes_left` (``references``: finished runs
+    outside ``runs`` to go by, e.g. :func:`finished_runs` of the root). It is marked ``*``
+    when only the method's runs on other tasks (or, for an ablation variant, its base
+    method's runs) are there to go by, and ``?`` with none. A last line sums the estimate,
+    also divided by ``jobs`` runs at a time.
 
     Examples:
         >>> import tempfile
@@ -186,38 +291,24 @@ def grid_status(runs: Sequence[GridRun], *, jobs: int = 1) -> list[str]:
         path = run.run_dir / "metrics.jsonl"
         rows = read_metrics(path) if path.exists() else []
         last.append(rows[-1] if rows else {})
-    finished: dict[tuple[str, str], list[tuple[float, float]]] = {}  # (wall min, env steps) of done runs
-    for run, row in zip(runs, last):
-        if run.done and "wall_time" in row and row.get("env_steps"):
-            finished.setdefault((run.task, run.method), []).append((row["wall_time"] / 60, row["env_steps"]))
-
-    def on_any_task(method: str) -> list[tuple[float, float]]:
-        return [m for (_, meth), ms in finished.items() if meth == method for m in ms]
-
+    estimates = estimate_minutes_left(runs, references)
     w = max([3, *map(len, names)])
     lines = [f"{'run':<{w}} {'state':<8} {'env steps':>10} {'success':>8} {'wall min':>9} {'left min':>9}"]
     total, unknown, marked = 0.0, [], False
-    for run, name, row in zip(runs, names, last):
+    for run, name, row, (est, other) in zip(runs, names, last, estimates):
         state = "done" if run.done else "partial" if run.resumable else "started" if run.run_dir.exists() else "todo"
         steps = f"{int(row['env_steps']):,}" if "env_steps" in row else "-"
         success = f"{row['eval/success_rate']:.2f}" if row.get("eval/success_rate") is not None else "-"
         wall = f"{row['wall_time'] / 60:.1f}" if "wall_time" in row else "-"
         if run.done:
             left = "0"
+        elif est is None:
+            left = "?"
+            unknown.append(run.method)
         else:
-            same = finished.get((run.task, run.method))
-            base = run.method.split(",")[0]  # an ablation variant goes by its method's runs
-            ref = same or on_any_task(run.method) or finished.get((run.task, base)) or on_any_task(base)
-            if not ref:
-                left = "?"
-                unknown.append(run.method)
-            else:
-                ref_wall = sum(m for m, _ in ref) / len(ref)
-                ref_steps = sum(n for _, n in ref) / len(ref)
-                est = ref_wall * max(0.0, 1.0 - row.get("env_steps", 0.0) / ref_steps)
-                total += est
-                marked = marked or not same
-                left = f"{est:.0f}" + ("" if same else "*")
+            total += est
+            marked = marked or other
+            left = f"{est:.0f}" + ("*" if other else "")
         lines.append(f"{name:<{w}} {state:<8} {steps:>10} {success:>8} {wall:>9} {left:>9}")
     if unknown:
         missing = ", ".join(sorted(set(unknown)))
@@ -354,8 +445,17 @@ def run_grid(
     env: dict | None = None,
     stop_timeout: float = 120.0,
     grid_command: Sequence[str] | None = None,
+    deadline: float | None = None,
+    estimate: Callable[[GridRun], float | None] | None = None,
 ) -> dict[str, list[GridRun]]:
     """Runs every unfinished run (``jobs`` at a time), resuming interrupted ones.
+
+    With a ``deadline`` (a ``time.time()``), a run is started only if ``estimate(run)``
+    (its minutes left, asked when its turn comes, e.g. from :func:`estimate_minutes_left`)
+    ends before it; a run that would not is left untouched (``"deferred"``) and the grid
+    goes on to the next one, which may be shorter. A run with no estimate (``None``) is
+    started. For machines that are taken back at a known time (a session, a batch job's
+    time limit), where a run cut short loses its work with the machine.
 
     A run is finished when its folder holds ``DONE.json`` (written after the recipe exits
     with status 0); finished runs are skipped, so a partly finished grid picks up where it
@@ -369,8 +469,11 @@ def run_grid(
     other run starts, and the exception goes on; a stopped run resumes from its last
     checkpoint when the grid is started again.
     """
+    if deadline is not None and estimate is None:
+        raise ValueError("run_grid(deadline=...) needs estimate=, the minutes a run has left")
     todo = [r for r in runs if not r.done]
-    result: dict[str, list[GridRun]] = {"skipped": [r for r in runs if r.done], "ok": [], "failed": []}
+    result: dict[str, list[GridRun]] = {"skipped": [r for r in runs if r.done], "ok": [], "failed": [],
+                                        "deferred": []}
     finished = [len(result["skipped"])]
 
     def default_event(what: str, run: GridRun) -> None:
@@ -387,6 +490,15 @@ def run_grid(
     stopping = threading.Event()
 
     def one(run: GridRun) -> tuple[str, GridRun]:
+        if deadline is not None:
+            left = (deadline - time.time()) / 60
+            need = estimate(run)
+            if need is not None and need > left:
+                event(f"deferred (about {need:.0f} min to go, {max(0.0, left):.0f} min before the deadline)", run)
+                return "deferred", run
+            if need is None:
+                logger.info("no estimate for %s/%s/seed%d: started (%.0f min before the deadline)",
+                            run.task, run.method, run.seed, left)
         run.run_dir.mkdir(parents=True, exist_ok=True)
         cmd = run_command(run, recipe, overrides)
         event("resume" if run.resumable else "start", run)
