@@ -6,6 +6,7 @@ import logging
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import threading
@@ -160,6 +161,12 @@ def auto_jobs(cores: int, per_run: int) -> int:
     return max(1, int(cores) // max(1, int(per_run)))
 
 
+def _rows(run: GridRun) -> list[dict]:
+    """The run's logged epochs (``metrics.jsonl``), ``[]`` before its first."""
+    path = run.run_dir / "metrics.jsonl"
+    return read_metrics(path) if path.exists() else []
+
+
 def finished_runs(root: str | os.PathLike) -> list[GridRun]:
     """Every finished run (a ``DONE.json``) under ``root/<task>/<method>/seed<k>``, whatever
     grid started it: the references :func:`estimate_minutes_left` may go by.
@@ -197,10 +204,7 @@ def _reference(rows: Sequence[Mapping]) -> tuple[float, float] | None:
             break
         rates.append(row["time/epoch_s"] / 60 / dsteps)
     if rates:
-        rates.sort()
-        mid = len(rates) // 2
-        rate = rates[mid] if len(rates) % 2 else (rates[mid - 1] + rates[mid]) / 2
-        return rate * steps, steps
+        return statistics.median(rates) * steps, steps
     return rows[-1]["wall_time"] / 60, steps
 
 
@@ -228,20 +232,21 @@ def estimate_minutes_left(runs: Sequence[GridRun], references: Sequence[GridRun]
         >>> estimate_minutes_left([done, todo])  # 10 min an epoch (the median), 3 epochs to go
         [(0.0, False), (30.0, False)]
     """
-    last_rows = []
-    for run in runs:
-        path = run.run_dir / "metrics.jsonl"
-        last_rows.append(read_metrics(path) if path.exists() else [])
+    return _estimates(runs, [_rows(run) for run in runs], references)
+
+
+def _estimates(runs: Sequence[GridRun], rows: Sequence[list[dict]], references: Sequence[GridRun]
+               ) -> list[tuple[float | None, bool]]:
+    """:func:`estimate_minutes_left` with each run's logged ``rows`` already read."""
+    logged = {run.run_dir.resolve(): r for run, r in zip(runs, rows)}
     finished: dict[tuple[str, str], list[tuple[float, float]]] = {}
-    seen = set()
-    for run, rows in [*zip(runs, last_rows), *((r, None) for r in references)]:
-        if not run.done or run.run_dir.resolve() in seen:
+    counted = set()  # a reference that is also one of the runs counts once
+    for run in [*runs, *references]:
+        key = run.run_dir.resolve()
+        if not run.done or key in counted:
             continue
-        seen.add(run.run_dir.resolve())
-        if rows is None:
-            path = run.run_dir / "metrics.jsonl"
-            rows = read_metrics(path) if path.exists() else []
-        ref = _reference(rows)
+        counted.add(key)
+        ref = _reference(logged[key] if key in logged else _rows(run))
         if ref is not None:
             finished.setdefault((run.task, run.method), []).append(ref)
 
@@ -249,7 +254,7 @@ def estimate_minutes_left(runs: Sequence[GridRun], references: Sequence[GridRun]
         return [m for (_, meth), ms in finished.items() if meth == method for m in ms]
 
     out: list[tuple[float | None, bool]] = []
-    for run, rows in zip(runs, last_rows):
+    for run, run_rows in zip(runs, rows):
         if run.done:
             out.append((0.0, False))
             continue
@@ -261,7 +266,7 @@ def estimate_minutes_left(runs: Sequence[GridRun], references: Sequence[GridRun]
             continue
         ref_min = sum(m for m, _ in ref) / len(ref)
         ref_steps = sum(n for _, n in ref) / len(ref)
-        steps = rows[-1].get("env_steps", 0.0) if rows else 0.0
+        steps = run_rows[-1].get("env_steps", 0.0) if run_rows else 0.0
         out.append((ref_min * max(0.0, 1.0 - steps / ref_steps), not same))
     return out
 
@@ -286,12 +291,9 @@ def grid_status(runs: Sequence[GridRun], *, jobs: int = 1, references: Sequence[
         left: ? (no finished run of her to go by)
     """
     names = [f"{run.task}/{run.method}/seed{run.seed}" for run in runs]
-    last = []
-    for run in runs:
-        path = run.run_dir / "metrics.jsonl"
-        rows = read_metrics(path) if path.exists() else []
-        last.append(rows[-1] if rows else {})
-    estimates = estimate_minutes_left(runs, references)
+    rows = [_rows(run) for run in runs]
+    last = [r[-1] if r else {} for r in rows]
+    estimates = _estimates(runs, rows, references)
     w = max([3, *map(len, names)])
     lines = [f"{'run':<{w}} {'state':<8} {'env steps':>10} {'success':>8} {'wall min':>9} {'left min':>9}"]
     total, unknown, marked = 0.0, [], False
