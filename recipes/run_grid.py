@@ -17,7 +17,11 @@ folder to commit that plot_results.py reads like ROOT (``--unfinished``: runs in
 too, with PROGRESS.json; ``--note TEXT``: stored in each DONE.json / PROGRESS.json).
 ``--finish-within MINUTES`` starts only the runs estimated (from the finished runs under
 ROOT) to end within MINUTES of the grid's start; the others are deferred. ``--vary KEY=V1,V2`` adds
-one-at-a-time ablation runs (Figure 3) in ROOT/<task>/<method>,KEY=V/seed<k>. At the end
+one-at-a-time ablation runs (Figure 3) in ROOT/<task>/<method>,KEY=V/seed<k>. ``--code REF``
+runs every run and resume from a clean clone of commit REF (a tag, branch or hash of this
+repository) in ROOT/.code/, so a grid that spans sessions keeps one code while the working
+tree moves on; each run records the commit in CODE.json and is never resumed with other
+code. At the end
 the script writes Figure 2 (and Figure 3 with ``--vary``) into ROOT and logs them to an
 offline wandb run in ROOT/figures.
 """
@@ -42,6 +46,7 @@ from torchrl_hcg.utils.grid import (
     plan_grid,
     run_grid,
 )
+from torchrl_hcg.utils.pinned_code import pin_code
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
 from torchrl_hcg.utils.provenance import cpu_info
 from torchrl_hcg.utils.signals import exit_on_termination
@@ -99,6 +104,9 @@ def main(argv=None) -> int:
                     help="start a run only if it is estimated to finish within MINUTES of the grid's start (from "
                          "the finished runs under ROOT, as --status estimates); others are deferred, not started. "
                          "For a machine taken back at a known time, where a run cut short loses its work")
+    ap.add_argument("--code", default=None, metavar="REF",
+                    help="run every run (and resume) from a clean clone of this commit, tag or branch, made in "
+                         "ROOT/.code/ (default: this working tree)")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
@@ -122,6 +130,13 @@ def main(argv=None) -> int:
         return 0
     if args.finish_within is not None and args.finish_within <= 0:
         ap.error(f"--finish-within must be > 0 minutes, got {args.finish_within:g}")
+    code = None
+    if args.code is not None:
+        try:
+            code = pin_code(args.code, args.root)
+        except (ValueError, RuntimeError) as err:
+            ap.error(str(err))
+        logging.info("grid code: commit %s (--code %s), from %s", code.commit, args.code, code.path)
     args.jobs = _jobs(args.jobs, args.overrides)
     deadline = None if args.finish_within is None else time.time() + 60 * args.finish_within
 
@@ -131,7 +146,8 @@ def main(argv=None) -> int:
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))
     with exit_on_termination():  # kill/SIGTERM stops the running runs too (each keeps its last checkpoint)
-        result = run_grid(runs, RECIPE, overrides=args.overrides, jobs=args.jobs,
+        result = run_grid(runs, code.recipe if code is not None else RECIPE, overrides=args.overrides, jobs=args.jobs,
+                          code=code,
                           grid_command=["python", "recipes/run_grid.py", *(sys.argv[1:] if argv is None else argv)],
                           deadline=deadline, estimate=estimate if deadline is not None else None)
     logging.info("grid: %d done, %d skipped (already finished), %d failed, %d deferred (would not finish within "

@@ -16,6 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_hcg.utils.pinned_code import CODE, PinnedCode, check_run_code, record_run_code
 from torchrl_hcg.utils.plotting import read_metrics, run_folder
 from torchrl_hcg.utils.provenance import PROVENANCE
 
@@ -25,8 +26,8 @@ DONE = "DONE.json"
 #: what :func:`export_runs` writes for a run exported before it finished
 PROGRESS = "PROGRESS.json"
 # what export_runs keeps of a run: its curves, its resolved config, the command, and the
-# commit, CPU and versions of each process that trained it
-EXPORT_FILES = ("metrics.jsonl", "metrics.csv", "config.yaml", DONE, PROVENANCE)
+# commit, CPU and versions of each process that trained it, the commit a pinned grid ran (--code)
+EXPORT_FILES = ("metrics.jsonl", "metrics.csv", "config.yaml", DONE, PROVENANCE, CODE)
 #: the exported files whose text may hold paths of the machine
 _PATH_FILES = ("config.yaml", DONE, PROVENANCE)
 ORDERS = ("seeds", "methods")  # plan_grid: seed by seed (every method at a seed first) | method by method
@@ -403,7 +404,7 @@ def export_runs(
         >>> [p.relative_to(dst).as_posix() for p in export_runs([done, todo], dst)]
         ['T/her/seed0']
         >>> sorted(p.name for p in (Path(dst) / "T" / "her" / "seed0").iterdir())
-        ['DONE.json', 'config.yaml', 'metrics.csv', 'metrics.jsonl', 'provenance.jsonl']
+        ['CODE.json', 'DONE.json', 'config.yaml', 'metrics.csv', 'metrics.jsonl', 'provenance.jsonl']
     """
     written = []
     for run in runs:
@@ -449,6 +450,7 @@ def run_grid(
     grid_command: Sequence[str] | None = None,
     deadline: float | None = None,
     estimate: Callable[[GridRun], float | None] | None = None,
+    code: PinnedCode | None = None,
 ) -> dict[str, list[GridRun]]:
     """Runs every unfinished run (``jobs`` at a time), resuming interrupted ones.
 
@@ -458,6 +460,12 @@ def run_grid(
     goes on to the next one, which may be shorter. A run with no estimate (``None``) is
     started. For machines that are taken back at a known time (a session, a batch job's
     time limit), where a run cut short loses its work with the machine.
+
+    With ``code`` (:func:`~torchrl_hcg.utils.pinned_code.pin_code`), every run executes that
+    clone's ``torchrl_hcg`` (first on ``PYTHONPATH``; pass the clone's recipe as ``recipe``),
+    records the commit in ``CODE.json`` and ``DONE.json``, and a run started from another
+    commit, or without one, is not resumed ("failed", with the reason); without ``code`` a run
+    that recorded a commit is not resumed either (:func:`~torchrl_hcg.utils.pinned_code.check_run_code`).
 
     A run is finished when its folder holds ``DONE.json`` (written after the recipe exits
     with status 0); finished runs are skipped, so a partly finished grid picks up where it
@@ -501,7 +509,13 @@ def run_grid(
             if need is None:
                 logger.info("no estimate for %s/%s/seed%d: started (%.0f min before the deadline)",
                             run.task, run.method, run.seed, left)
+        problem = check_run_code(run.run_dir, code.commit if code is not None else None)
+        if problem is not None:
+            event(f"failed ({problem})", run)
+            return "failed", run
         run.run_dir.mkdir(parents=True, exist_ok=True)
+        if code is not None:
+            record_run_code(run.run_dir, code)
         cmd = run_command(run, recipe, overrides)
         event("resume" if run.resumable else "start", run)
         t0 = time.time()
@@ -509,7 +523,8 @@ def run_grid(
             with live_lock:
                 if stopping.is_set():
                     return "failed", run
-                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                        env=code.env(env) if code is not None else env)
                 live.add(proc)
             try:
                 rc = proc.wait()
@@ -520,6 +535,8 @@ def run_grid(
             done = {"command": cmd, "seconds": time.time() - t0}
             if grid_command is not None:
                 done["grid_command"] = list(grid_command)
+            if code is not None:
+                done["code"] = {"commit": code.commit, "ref": code.ref}
             (run.run_dir / DONE).write_text(json.dumps(done))
             event("done", run)
             return "ok", run
