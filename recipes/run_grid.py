@@ -16,7 +16,8 @@ run on 2 cores); a larger ``--jobs`` is warned about.
 folder to commit that plot_results.py reads like ROOT (``--unfinished``: runs in progress
 too, with PROGRESS.json; ``--note TEXT``: stored in each DONE.json / PROGRESS.json).
 ``--finish-within MINUTES`` starts only the runs estimated (from the finished runs under
-ROOT) to end within MINUTES of the grid's start; the others are deferred. ``--vary KEY=V1,V2`` adds
+ROOT, and under ``--estimate-from DIR...``, e.g. the exports in docs/runs/) to end within
+MINUTES of the grid's start; the others are deferred. ``--vary KEY=V1,V2`` adds
 one-at-a-time ablation runs (Figure 3) in ROOT/<task>/<method>,KEY=V/seed<k>. ``--code REF``
 runs every run and resume from a clean clone of commit REF (a tag, branch or hash of this
 repository) in ROOT/.code/, so a grid that spans sessions keeps one code while the working
@@ -104,6 +105,9 @@ def main(argv=None) -> int:
                     help="start a run only if it is estimated to finish within MINUTES of the grid's start (from "
                          "the finished runs under ROOT, as --status estimates); others are deferred, not started. "
                          "For a machine taken back at a known time, where a run cut short loses its work")
+    ap.add_argument("--estimate-from", nargs="+", default=[], metavar="DIR",
+                    help="more finished runs for --status and --finish-within to estimate by (exported runs, e.g. "
+                         "docs/runs/paper23, on a machine whose grid root is new)")
     ap.add_argument("--code", default=None, metavar="REF",
                     help="run every run (and resume) from a clean clone of this commit, tag or branch, made in "
                          "ROOT/.code/ (default: this working tree)")
@@ -120,8 +124,15 @@ def main(argv=None) -> int:
     runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order)
     if args.jobs is not None and args.jobs < 1:
         ap.error(f"--jobs must be >= 1, got {args.jobs}")
+    for folder in args.estimate_from:
+        if not Path(folder).is_dir():
+            ap.error(f"--estimate-from {folder!r}: not a folder (a grid root or an export such as docs/runs/paper23)")
+
+    def references():  # the finished runs the estimates go by: ROOT's, then the --estimate-from folders'
+        return [r for folder in (args.root, *args.estimate_from) for r in finished_runs(folder)]
+
     if args.status:
-        print("\n".join(grid_status(runs, jobs=_jobs(args.jobs, args.overrides), references=finished_runs(args.root))))
+        print("\n".join(grid_status(runs, jobs=_jobs(args.jobs, args.overrides), references=references())))
         return 0
     if args.export:
         written = export_runs(runs, args.export, unfinished=args.unfinished, note=args.note)
@@ -141,7 +152,7 @@ def main(argv=None) -> int:
     deadline = None if args.finish_within is None else time.time() + 60 * args.finish_within
 
     def estimate(run):
-        return estimate_minutes_left([run], finished_runs(args.root))[0][0]
+        return estimate_minutes_left([run], references())[0][0]
 
     logging.info("grid: %d runs (%d tasks x %d method variants x %d seeds)", len(runs), len(args.tasks),
                  len(runs) // max(1, len(args.tasks) * len(args.seeds)), len(args.seeds))

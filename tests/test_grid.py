@@ -289,3 +289,25 @@ def test_finish_within_on_the_command_line(tmp_path):
     assert status.stdout.splitlines()[1].split()[-1] == "100"  # --status goes by the root's finished runs too
     bad = subprocess.run([*script, "--finish-within", "0"], capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "--finish-within must be > 0 minutes, got 0" in bad.stderr
+
+
+def test_estimates_from_exported_runs_on_a_new_root(tmp_path):
+    """A new machine's grid root has no finished run; --estimate-from goes by exported ones."""
+    export = tmp_path / "export"
+    (ref,) = plan_grid(export, ["PointMassGoal-v0"], ["her"], [0])
+    _metrics(ref, {"env_steps": 1000.0, "time/epoch_s": 3000.0, "wall_time": 3000.0})  # 50 min a run
+    (ref.run_dir / "DONE.json").write_text("{}")
+    script = [sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path / "new"), "--tasks",
+              "PointMassGoal-v0", "--methods", "her", "--seeds", "1", "--no-plot"]
+    status = subprocess.run([*script, "--status"], capture_output=True, text=True, timeout=120)
+    assert status.stdout.splitlines()[1].split()[-1] == "?"  # nothing to go by
+    status = subprocess.run([*script, "--status", "--estimate-from", str(export)], capture_output=True, text=True,
+                            timeout=120)
+    assert status.returncode == 0, status.stderr[-2000:]
+    assert status.stdout.splitlines()[1].split()[-1] == "50"
+    out = subprocess.run([*script, "--finish-within", "20", "--estimate-from", str(export)], capture_output=True,
+                         text=True, timeout=120)
+    assert "deferred (about 50 min to go, 20 min before the deadline)" in out.stderr
+    bad = subprocess.run([*script, "--status", "--estimate-from", str(tmp_path / "nope")], capture_output=True,
+                         text=True, timeout=120)
+    assert bad.returncode == 2 and "--estimate-from" in bad.stderr and "not a folder" in bad.stderr
