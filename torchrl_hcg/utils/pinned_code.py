@@ -22,6 +22,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from torchrl_hcg.utils.provenance import code_revision
+
 logger = logging.getLogger(__name__)
 
 #: the file of a run folder naming the commit the run was started with (``--code``)
@@ -33,12 +35,9 @@ _REPO = Path(__file__).resolve().parents[2]  # the checkout holding this package
 
 def _git(*args: str, cwd: str | os.PathLike) -> str:
     try:
-        out = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=False)
+        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout.strip()
     except FileNotFoundError as err:
         raise RuntimeError("--code needs git on PATH") from err
-    if out.returncode != 0:
-        raise subprocess.CalledProcessError(out.returncode, ["git", *args], out.stdout, out.stderr)
-    return out.stdout.strip()
 
 
 def resolve_commit(ref: str, repo: str | os.PathLike = _REPO) -> str:
@@ -89,11 +88,10 @@ class PinnedCode:
 
 
 def _verify_clone(path: Path, commit: str) -> None:
-    head = _git("rev-parse", "HEAD", cwd=path)
-    changed = _git("status", "--porcelain", "--untracked-files=no", cwd=path)
-    if head != commit or changed:
-        first = changed.splitlines()[0] if changed else ""
-        what = f"its HEAD is {head}" if head != commit else f"its tracked files were changed ({first} ...)"
+    rev = code_revision(path)  # the same reading of HEAD and of changed tracked files as provenance.jsonl's
+    if rev is None or rev["commit"] != commit or rev["dirty"]:
+        what = ("it is not a git checkout" if rev is None else f"its HEAD is {rev['commit']}"
+                if rev["commit"] != commit else "its tracked files were changed since that commit")
         raise RuntimeError(f"{path} should be a clean clone of {commit}, but {what}: remove it and run the grid "
                            "again to have it made afresh")
 
@@ -130,12 +128,8 @@ def pin_code(ref: str, root: str | os.PathLike, repo: str | os.PathLike = _REPO)
     return PinnedCode(commit=commit, ref=ref, path=dest)
 
 
-def run_code(run_dir: str | os.PathLike) -> str | None:
-    """The commit recorded in ``run_dir/CODE.json``, or ``None`` when there is none.
-
-    Raises:
-        ValueError: the file exists but is not a JSON object with a ``commit`` string.
-    """
+def _code_record(run_dir: str | os.PathLike) -> dict | None:
+    """``run_dir/CODE.json`` read and checked (``None`` when there is none)."""
     path = Path(run_dir) / CODE
     if not path.exists():
         return None
@@ -146,7 +140,17 @@ def run_code(run_dir: str | os.PathLike) -> str | None:
             raise TypeError(commit)
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path}: not a code record ({{\"commit\": \"<hash>\", ...}}): {err!r}") from None
-    return commit
+    return info
+
+
+def run_code(run_dir: str | os.PathLike) -> str | None:
+    """The commit recorded in ``run_dir/CODE.json``, or ``None`` when there is none.
+
+    Raises:
+        ValueError: the file exists but is not a JSON object with a ``commit`` string.
+    """
+    record = _code_record(run_dir)
+    return None if record is None else record["commit"]
 
 
 def check_run_code(run_dir: str | os.PathLike, commit: str | None) -> str | None:
@@ -169,13 +173,14 @@ def check_run_code(run_dir: str | os.PathLike, commit: str | None) -> str | None
     """
     run_dir = Path(run_dir)
     try:
-        recorded = run_code(run_dir)
+        record = _code_record(run_dir)
     except ValueError as err:
         return str(err)
-    if recorded is not None:
+    if record is not None:
+        recorded = record["commit"]
         if recorded == commit:
             return None
-        ref = json.loads((run_dir / CODE).read_text()).get("ref") or recorded[:12]
+        ref = record.get("ref") or recorded[:12]
         now = f"this grid pins {commit[:12]}" if commit else "this grid runs the working tree's code"
         return (f"{run_dir}: it was started from commit {recorded[:12]} (--code {ref}) and {now}; resuming would mix "
                 f"two codes in one run: pass --code {recorded[:12]}")
