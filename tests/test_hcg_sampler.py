@@ -475,3 +475,31 @@ def test_builder_wires_and_checks_candidate_pool():
         validate_config({**cfg, "hcg": {"candidate_pool": "buffer"}})
     with pytest.raises(ValueError, match=r"hcg\.pool_candidates=-2"):
         validate_config({**cfg, "hcg": {"pool_candidates": -2}})
+
+
+@pytest.mark.parametrize("pool", ["future", "pool"])
+def test_candidates_are_what_the_draw_weighs(pool):
+    """``candidates`` returns the goals and log weights the SIR draw of ``sample`` uses: the
+    same generator state gives the same goals, and ``prior_log_weights`` is the flat part."""
+    rb, sampler, index = _pool_setup(pool=pool)
+    _fit(sampler, index)
+    n, T_ = 6, 10
+    ep, t = torch.tensor([0, 3, 5, 1]), torch.tensor([2, 9, 0, 4])
+    state = rb._rng.get_state()
+    if pool == "pool":
+        goals, _, _ = sampler.pool_goals(rb.storage, ep, t, n, T_)
+    else:
+        goals = sampler.curriculum_goals(rb.storage, ep, t, T_)
+    rb._rng.set_state(state)
+    cand, logw = sampler.candidates(rb.storage, ep, t, n, T_)
+    choice = sampler._resample(logw)
+    assert torch.equal(cand[torch.arange(4), choice], goals)
+    C = 1 + F + S if pool == "pool" else F
+    assert cand.shape == (4, C, 2) and logw.shape == (4, C)
+    prior = sampler.prior_log_weights()
+    assert prior.shape == (C,) and bool((prior[1:] == 0).all())
+    # "pool": the original goal is kept with probability 1 - relabel_prob (0.2) under flat weights
+    assert float(torch.softmax(prior, 0)[0]) == pytest.approx(0.2 if pool == "pool" else 1 / F)
+    rb._rng.set_state(state)
+    flat = sampler.candidate_log_weights(rb.storage, ep, t, cand)
+    assert torch.allclose(logw - flat, prior.expand_as(logw), atol=1e-5)

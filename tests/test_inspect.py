@@ -10,7 +10,14 @@ import torch
 from omegaconf import OmegaConf
 
 from torchrl_hcg.trainers import build_trainer
-from torchrl_hcg.trainers.inspect import batch_composition, bound_by_motion, curriculum_sources, hcg_hook
+from torchrl_hcg.trainers.inspect import (
+    batch_composition,
+    bound_by_motion,
+    curriculum_sources,
+    hcg_hook,
+    sir_effect,
+    sir_shift,
+)
 from torchrl_hcg.trainers.run import load_run
 
 CFG = {
@@ -183,3 +190,48 @@ def test_composition_counts_by_hand():
     # met after the step: 1st (0.01) and 2nd (0); met before: 1st only; |g - ag| = 0.01 + 0.5 + 1
     assert out == pytest.approx({"relabelled": 2, "reward_zero": 2, "met_before": 1, "moving": 1,
                                  "goal_distance": 1.51})
+
+
+def test_sir_shift_by_hand():
+    """Row 0: four copies of one goal (the object stays put): nothing can move, whatever the
+    weights. Row 1: goals a, a, b, c with weights 2:1:1:1 against the flat draw: a gets
+    3/5 against 1/2, b and c 1/5 against 1/4, so the total variation is (0.1 + 0.05 + 0.05) / 2."""
+    cand = torch.tensor([[[5.0], [5.0], [5.0], [5.0]], [[0.0], [0.0], [1.0], [2.0]]])
+    logw = torch.tensor([[math.log(4), 0.0, 0.0, 0.0], [math.log(2), 0.0, 0.0, 0.0]])
+    out = sir_shift(cand, logw, torch.zeros(4))
+    assert out["static"].tolist() == [True, False]
+    assert out["shift"][0] == 0.0
+    assert float(out["shift"][1]) == pytest.approx(0.1)
+    assert float(out["ess"][1]) == pytest.approx(1 / (4 / 25 + 3 / 25))  # 25/7
+    assert float(out["max_weight"][1]) == pytest.approx(0.4)
+    # against a prior that already is the draw, nothing moves
+    assert float(sir_shift(cand, logw, logw[1])["shift"][1]) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_sir_effect_on_a_trained_run(hcg_run):
+    trainer = load_run(hcg_run)
+    try:
+        sampler = hcg_hook(trainer).sampler
+        rng = sampler._generator()
+        before = rng.get_state() if rng is not None else torch.get_rng_state()
+        out = sir_effect(trainer, 2000, generator=torch.Generator().manual_seed(0))
+        after = rng.get_state() if rng is not None else torch.get_rng_state()
+        assert torch.equal(before, after)  # the run's draws are not disturbed
+        assert out["candidate_pool"] == "future" and out["candidates"] == sampler.num_candidates
+        assert 0.0 <= out["static_rows"] <= 1.0 and 0.0 <= out["shift"] <= out["shift_moving"] + 1e-12 <= 1.0
+        assert out["batch_shift"] == pytest.approx(sampler.relabel_prob * out["shift"])
+        assert 1.0 <= out["ess"] <= sampler.num_candidates + 1e-9
+        # the same transitions under the pool: 1 + F + S candidates, every row drawn; the sampler keeps its pool
+        pool = sir_effect(trainer, 2000, candidate_pool="pool", generator=torch.Generator().manual_seed(0))
+        assert pool["candidates"] == 1 + sampler.num_candidates + sampler.pool_candidates
+        assert pool["batch_shift"] == pytest.approx(pool["shift"])
+        assert sampler.candidate_pool == "future"
+        # a flat curriculum moves nothing: the draw is HER's
+        sampler.log_weights = lambda features: torch.zeros(features.shape[0])
+        flat = sir_effect(trainer, 2000, generator=torch.Generator().manual_seed(0))
+        assert flat["shift"] == pytest.approx(0.0, abs=1e-12)
+        assert flat["ess"] == pytest.approx(sampler.num_candidates)
+        with pytest.raises(ValueError, match="candidate_pool"):
+            sir_effect(trainer, 10, candidate_pool="nope")
+    finally:
+        trainer.collector.shutdown()

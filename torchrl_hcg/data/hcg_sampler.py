@@ -185,16 +185,58 @@ class HCGSampler(HERSampler):
 
     def curriculum_goals(self, storage, ep: torch.Tensor, t: torch.Tensor, horizon: int) -> torch.Tensor:
         """SIR over ``num_candidates`` future goals per transition, weighted by ``p_i``."""
+        cand = self.future_candidate_goals(storage, ep, t, horizon)
+        choice = self._resample(self.candidate_log_weights(storage, ep, t, cand))
+        return cand[torch.arange(ep.shape[0]), choice]
+
+    def future_candidate_goals(self, storage, ep: torch.Tensor, t: torch.Tensor, horizon: int) -> torch.Tensor:
+        """The ``"future"`` candidates ``[B, C, G]`` of transitions ``(ep, t)``: ``C =
+        num_candidates`` post-step achieved goals ``ag_{t'+1}`` of the same episode, ``t'``
+        uniform in ``[t, T-1]`` (HER ``future``), drawn with the sampler's generator."""
         B, C = ep.shape[0], self.num_candidates
         ep_c = ep.repeat_interleave(C)
         t_c = t.repeat_interleave(C)
         offset = self._randint(horizon - t_c, B * C)
-        cand = read_storage(storage, self.achieved_goal_key, (ep_c, t_c + offset)).view(B, C, -1)
+        return read_storage(storage, self.achieved_goal_key, (ep_c, t_c + offset)).view(B, C, -1)
+
+    def candidate_log_weights(self, storage, ep: torch.Tensor, t: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+        """:meth:`log_weights` ``[B, C]`` of candidate goals ``cand`` ``[B, C, G]`` relative to the
+        pre-step achieved goal ``g_s`` of each transition ``(ep, t)`` (no prior added)."""
+        B, C = cand.shape[:2]
         ag = read_storage(storage, self.state_goal_key, (ep, t))
         feat = self.index.goal_feature(cand, ag.unsqueeze(1).expand_as(cand))
-        logw = self.log_weights(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
-        choice = self._resample(logw)
-        return cand[torch.arange(B), choice]
+        return self.log_weights(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
+
+    def candidates(
+        self, storage, ep: torch.Tensor, t: torch.Tensor, num_episodes: int, horizon: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The SIR candidates ``[B, C, G]`` of transitions ``(ep, t)`` under ``candidate_pool``
+        and their log weights ``[B, C]`` as the draw uses them: the curriculum's
+        (:meth:`candidate_log_weights`) plus :meth:`prior_log_weights`. Draws as
+        :meth:`sample` does, with the sampler's generator; needs a fitted curriculum."""
+        if self.candidate_pool == "pool":
+            cand = self.pool_candidate_goals(storage, ep, t, num_episodes, horizon)
+        else:
+            cand = self.future_candidate_goals(storage, ep, t, horizon)
+        logw = self.candidate_log_weights(storage, ep, t, cand)
+        if self.candidate_pool == "pool":
+            # the original goal's prior: with flat curriculum weights it is kept with probability
+            # 1 - relabel_prob (0.2 for replay_k 4; 0.5 for replay_k 1, the paper's transitions
+            # stored "twice"), as in HER, instead of 1/C
+            logw[:, 0] = logw[:, 0] + self._original_log_prior(cand.shape[1])
+        return cand, logw
+
+    def prior_log_weights(self, num_candidates: int | None = None) -> torch.Tensor:
+        """``FloatTensor[C]``: the log weights of the draw with a flat curriculum (what
+        :meth:`candidates` adds to the curriculum's): zeros under ``"future"`` (HER's uniform
+        future goal); under ``"pool"``, column 0 (the original goal) at
+        :meth:`_original_log_prior`."""
+        if num_candidates is None:
+            num_candidates = self.num_candidates + (1 + self.pool_candidates if self.candidate_pool == "pool" else 0)
+        prior = torch.zeros(num_candidates)
+        if self.candidate_pool == "pool":
+            prior[0] = self._original_log_prior(num_candidates)
+        return prior
 
     def _resample(self, logw: torch.Tensor) -> torch.Tensor:
         """One SIR draw per row of log weights ``[B, C]``: ``LongTensor[B]`` on the cpu, drawn
@@ -247,15 +289,8 @@ class HCGSampler(HERSampler):
         weighted by :meth:`log_weights` of their goal features relative to the transition's
         own ``g_s``. Returns the kept goals ``[B, G]``, the mask ``kept != original`` ``[B]``
         and the :data:`POOL_SOURCES` index of each kept candidate ``[B]``."""
-        cand = self.pool_candidate_goals(storage, ep, t, num_episodes, horizon)
-        B, C = cand.shape[:2]
-        ag = read_storage(storage, self.state_goal_key, (ep, t))
-        feat = self.index.goal_feature(cand, ag.unsqueeze(1).expand_as(cand))
-        logw = self.log_weights(feat.reshape(B * C, -1).to(torch.float32)).view(B, C)
-        # the original goal's prior: with flat curriculum weights it is kept with probability
-        # 1 - relabel_prob (0.2 for replay_k 4; 0.5 for replay_k 1, the paper's transitions
-        # stored "twice"), as in HER, instead of 1/C
-        logw[:, 0] = logw[:, 0] + self._original_log_prior(C)
+        cand, logw = self.candidates(storage, ep, t, num_episodes, horizon)
+        B = cand.shape[0]
         choice = self._resample(logw)
         goals = cand[torch.arange(B), choice]
         mask = (goals != cand[:, 0]).any(-1)

@@ -9,8 +9,10 @@ from typing import Any
 import torch
 
 from torchrl_hcg.data.curriculum import ClusterSkewedGMM
+from torchrl_hcg.data.hcg_sampler import CANDIDATE_POOLS
+from torchrl_hcg.data.her import _episode_shape
 
-__all__ = ["batch_composition", "bound_by_motion", "curriculum_sources", "hcg_hook"]
+__all__ = ["batch_composition", "bound_by_motion", "curriculum_sources", "hcg_hook", "sir_effect", "sir_shift"]
 
 
 def hcg_hook(trainer: Any) -> Any:
@@ -196,3 +198,108 @@ def curriculum_sources(
     out["index"] = {"clusters": float(k), "original_clusters": float(on_original.sum()),
                     "valid_fraction": float(valid.float().mean())}
     return out
+
+
+def sir_shift(cand: torch.Tensor, logw: torch.Tensor, prior: torch.Tensor) -> dict[str, torch.Tensor]:
+    """How far a SIR draw over candidates moves from the draw under ``prior`` alone, per row.
+
+    ``cand`` ``[B, C, G]`` are the candidate goals, ``logw`` ``[B, C]`` the draw's log weights
+    and ``prior`` ``[C]`` the log weights of the reference draw (a flat curriculum). Candidates
+    that are the same goal are merged first, so that a row whose candidates are all one goal
+    moves nothing whatever its weights. Returns per row: ``shift``, the total variation
+    distance between the two distributions over distinct goals; ``static``, whether all
+    candidates are one goal; ``ess``, the effective number of candidates ``1 / sum w^2`` of
+    the draw; ``max_weight``.
+
+    Examples:
+        >>> import math, torch
+        >>> cand = torch.tensor([[[0.], [0.], [1.], [2.]]])  # goals a, a, b, c
+        >>> out = sir_shift(cand, torch.tensor([[math.log(2), 0., 0., 0.]]), torch.zeros(4))
+        >>> round(float(out["shift"]), 4)  # a: 3/5 against 1/2, b and c: 1/5 against 1/4
+        0.1
+    """
+    w = torch.softmax(logw.double(), -1)
+    w0 = torch.softmax(prior.double(), -1).expand_as(w)
+    same = (cand.unsqueeze(2) == cand.unsqueeze(1)).all(-1).double()  # [B, C, C]
+    group_w = (same @ w.unsqueeze(-1)).squeeze(-1)  # each column: the mass of its goal
+    group_w0 = (same @ w0.unsqueeze(-1)).squeeze(-1)
+    size = same.sum(-1)  # each goal appears size times among the columns
+    static = (size == cand.shape[1]).all(-1)
+    return {
+        "shift": (0.5 * ((group_w - group_w0).abs() / size).sum(-1)).masked_fill(static, 0.0),
+        "static": static,
+        "ess": 1.0 / (w**2).sum(-1),
+        "max_weight": w.amax(-1),
+    }
+
+
+@torch.no_grad()
+def sir_effect(
+    trainer: Any, transitions: int = 20_000, *, candidate_pool: str | None = None,
+    generator: torch.Generator | None = None,
+) -> dict[str, Any]:
+    """How much the curriculum's SIR draw (Eq. 8, :meth:`~torchrl_hcg.data.HCGSampler.candidates`)
+    changes the goals of a run's replay batches, against the same draw with a flat curriculum
+    (HER ``future`` for ``hcg.candidate_pool=future``; HER's keep-or-relabel odds over the
+    pool for ``pool``).
+
+    ``transitions`` uniform transitions of the buffer (drawn with ``generator``) get their
+    candidates and weights as :meth:`~torchrl_hcg.data.HCGSampler.sample` computes them; the
+    sampler's generator is restored afterwards. Reported: ``static_rows``, the share of
+    transitions whose candidates are all one goal (in the Fetch object tasks: the object does
+    not move in the rest of the episode), where no weighting can change the goal;
+    ``ess`` (of ``candidates``) and ``max_weight``, means over the other rows; ``shift``, the
+    mean total variation distance between the curriculum's and the flat draw over distinct
+    goals (:func:`sir_shift`; 0 = HER's goals, 1 = disjoint), over all rows and over the
+    others (``shift_moving``); ``batch_shift``: ``shift`` times the share of batch rows the
+    draw applies to (the relabelled ones under ``future``, every row under ``pool``).
+    ``candidate_pool`` (``"future"`` or ``"pool"``) evaluates the draw over that pool instead
+    of the run's, with the same buffer and curriculum (the sampler is left as it was).
+
+    Raises:
+        ValueError: if the run is not HCG, has the curriculum off, or has not fitted it yet,
+            or for an unknown ``candidate_pool``.
+    """
+    sampler = hcg_hook(trainer).sampler
+    if sampler is None or not sampler.use_curriculum:
+        raise ValueError("this HCG run has the curriculum off (hcg.curriculum=false)")
+    if not sampler.curriculum.is_fitted:
+        raise ValueError("the curriculum is not fitted yet: inspect a run past its first curriculum update")
+    storage = trainer.replay_buffer.storage
+    num_episodes, horizon = _episode_shape(storage)
+    ep = torch.randint(num_episodes, (transitions,), generator=generator)
+    t = torch.randint(horizon, (transitions,), generator=generator)
+    run_pool = sampler.candidate_pool
+    pool = run_pool if candidate_pool is None else candidate_pool
+    if pool not in CANDIDATE_POOLS:
+        raise ValueError(f"candidate_pool must be one of {CANDIDATE_POOLS}, got {candidate_pool!r}.")
+    rng = sampler._generator()
+    state = rng.get_state() if rng is not None else torch.get_rng_state()
+    sampler.candidate_pool = pool
+    try:
+        cand, logw = sampler.candidates(storage, ep, t, num_episodes, horizon)
+        prior = sampler.prior_log_weights(cand.shape[1])
+    finally:  # the run's sampler and draws go on as if it had not been inspected
+        sampler.candidate_pool = run_pool
+        if rng is not None:
+            rng.set_state(state)
+        else:
+            torch.set_rng_state(state)
+    out = sir_shift(cand.cpu(), logw.cpu(), prior)
+    moving = ~out["static"]
+
+    def mean(x: torch.Tensor) -> float:
+        return float(x.double().mean()) if x.numel() else float("nan")
+
+    applies = 1.0 if pool == "pool" else sampler.relabel_prob
+    return {
+        "candidate_pool": pool,
+        "transitions": float(transitions),
+        "candidates": float(cand.shape[1]),
+        "static_rows": mean(out["static"]),
+        "ess": mean(out["ess"][moving]),
+        "max_weight": mean(out["max_weight"][moving]),
+        "shift": mean(out["shift"]),
+        "shift_moving": mean(out["shift"][moving]),
+        "batch_shift": applies * mean(out["shift"]),
+    }
