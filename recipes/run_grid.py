@@ -90,6 +90,8 @@ def main(argv=None) -> int:
                     help="runs at a time (default: as many as fit on the usable cores without oversubscription, "
                          "from the runs' threads and env workers)")
     ap.add_argument("--vary", nargs="*", default=[], metavar="KEY=V1,V2", help="one-at-a-time ablation values")
+    ap.add_argument("--variants-only", action="store_true",
+                    help="run the --vary variants without the methods' default runs (done elsewhere)")
     ap.add_argument("--order", default=ORDERS[0], choices=ORDERS,
                     help="seeds: every method at seed 0 first, then seed 1, ... (a stopped grid stays comparable)")
     ap.add_argument("--status", action="store_true",
@@ -121,7 +123,11 @@ def main(argv=None) -> int:
         vary = parse_vary(args.vary)
     except ValueError as err:
         ap.error(str(err))
-    runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order)
+    try:
+        runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order,
+                         variants_only=args.variants_only)
+    except ValueError as err:
+        ap.error(str(err).replace("variants_only", "--variants-only"))
     if args.jobs is not None and args.jobs < 1:
         ap.error(f"--jobs must be >= 1, got {args.jobs}")
     for folder in args.estimate_from:

@@ -311,3 +311,32 @@ def test_estimates_from_exported_runs_on_a_new_root(tmp_path):
     bad = subprocess.run([*script, "--status", "--estimate-from", str(tmp_path / "nope")], capture_output=True,
                          text=True, timeout=120)
     assert bad.returncode == 2 and "--estimate-from" in bad.stderr and "not a folder" in bad.stderr
+
+
+def test_variants_only_plans_and_runs_the_variants_alone(tmp_path):
+    """``--variants-only``: an arm added after its method's default runs finished elsewhere
+    (e.g. exported) runs alone, not with the default run again; a --vary that applies to
+    no method is refused with the flag named."""
+    import pytest
+
+    runs = plan_grid(tmp_path, ["T"], ["her", "hcg"], [0, 1], vary={"hcg.candidate_pool": ["pool"]},
+                     variants_only=True)
+    assert [(r.method, r.seed, r.overrides) for r in runs] == [
+        ("hcg,hcg.candidate_pool=pool", 0, ("hcg.candidate_pool=pool",)),
+        ("hcg,hcg.candidate_pool=pool", 1, ("hcg.candidate_pool=pool",)),
+    ]
+    with pytest.raises(ValueError, match="variants_only needs --vary values"):
+        plan_grid(tmp_path, ["T"], ["her"], [0], vary={"hcg.candidate_pool": ["pool"]}, variants_only=True)
+    with pytest.raises(ValueError, match="variants_only"):
+        plan_grid(tmp_path, ["T"], ["hcg"], [0], variants_only=True)
+    script = [sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path), "--tasks",
+              "PointMassGoal-v0", "--methods", "hcg", "--seeds", "0", "--vary", "hcg.bound_mode=max", "--status"]
+    out = subprocess.run([*script, "--variants-only"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    listed = [line.split()[0] for line in out.stdout.splitlines()[1:] if line.startswith("PointMassGoal-v0/")]
+    assert listed == ["PointMassGoal-v0/hcg,hcg.bound_mode=max/seed0"]
+    both = subprocess.run(script, capture_output=True, text=True, timeout=120)
+    assert "PointMassGoal-v0/hcg/seed0" in both.stdout
+    bad = subprocess.run([*script[:7], "her", *script[8:], "--variants-only"], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode != 0 and "--variants-only needs --vary values" in bad.stderr

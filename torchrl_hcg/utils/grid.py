@@ -98,6 +98,7 @@ def plan_grid(
     seeds: Sequence[int],
     vary: Mapping[str, Sequence[str]] | None = None,
     order: str = "seeds",
+    variants_only: bool = False,
 ) -> list[GridRun]:
     """Every run of the grid, laid out as ``root/<task>/<method>/seed<k>`` (what
     :func:`~torchrl_hcg.utils.plotting.load_runs` reads).
@@ -105,7 +106,8 @@ def plan_grid(
     ``vary`` adds one-at-a-time ablation variants: for each ``key`` and each of its values,
     every method the key applies to (``hcg.*`` keys to ``hcg``, ``ebp.*`` to ``ebp``,
     ``cher.*`` to ``cher``, any other key to every method) gets a variant run in
-    ``root/<task>/<method>,<key>=<value>/seed<k>``, next to the method's default run.
+    ``root/<task>/<method>,<key>=<value>/seed<k>``, next to the method's default run
+    (``variants_only=True``: the variants alone, e.g. once the default runs are done elsewhere).
 
     ``order="seeds"`` (default) lists every method variant at the first seed before any
     run at the next seed, so a grid stopped part way holds a like-for-like comparison
@@ -119,14 +121,20 @@ def plan_grid(
         >>> [(r.method, r.kind, r.overrides) for r in plan_grid("g", ["T"], ["her", "hcg"], [0],
         ...                                                     vary={"hcg.lipschitz": ["1"]})]
         [('her', 'her', ()), ('hcg', 'hcg', ()), ('hcg,hcg.lipschitz=1', 'hcg', ('hcg.lipschitz=1',))]
+        >>> [r.method for r in plan_grid("g", ["T"], ["hcg"], [0], vary={"hcg.bound_mode": ["max"]},
+        ...                              variants_only=True)]
+        ['hcg,hcg.bound_mode=max']
     """
     if order not in ORDERS:
         raise ValueError(f"plan_grid order must be one of {ORDERS}, got {order!r}")
-    variants: list[tuple[str, str, tuple[str, ...]]] = [(m, m, ()) for m in methods]
+    variants: list[tuple[str, str, tuple[str, ...]]] = [] if variants_only else [(m, m, ()) for m in methods]
     for key, values in (vary or {}).items():
         for m in methods:
             if applies_to(key, m):
                 variants += [(f"{m},{key}={v}", m, (f"{key}={v}",)) for v in values]
+    if variants_only and not variants:
+        raise ValueError("variants_only needs --vary values that apply to one of the methods "
+                         f"{list(methods)}, got {dict(vary or {})}")
     if order == "seeds":
         cells = [(t, v, s) for t in tasks for s in seeds for v in variants]
     else:
