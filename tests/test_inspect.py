@@ -233,5 +233,7 @@ def test_sir_effect_on_a_trained_run(hcg_run):
         assert flat["ess"] == pytest.approx(sampler.num_candidates)
         with pytest.raises(ValueError, match="candidate_pool"):
             sir_effect(trainer, 10, candidate_pool="nope")
+        with pytest.raises(ValueError, match="--sir-transitions.*got 0"):
+            sir_effect(trainer, 0)
     finally:
         trainer.collector.shutdown()

@@ -258,8 +258,10 @@ def sir_effect(
 
     Raises:
         ValueError: if the run is not HCG, has the curriculum off, or has not fitted it yet,
-            or for an unknown ``candidate_pool``.
+            for an unknown ``candidate_pool``, or for ``transitions < 1``.
     """
+    if isinstance(transitions, bool) or not isinstance(transitions, int) or transitions < 1:
+        raise ValueError(f"transitions (--sir-transitions) must be an int >= 1, got {transitions!r}")
     sampler = hcg_hook(trainer).sampler
     if sampler is None or not sampler.use_curriculum:
         raise ValueError("this HCG run has the curriculum off (hcg.curriculum=false)")
