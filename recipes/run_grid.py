@@ -113,6 +113,10 @@ def main(argv=None) -> int:
     ap.add_argument("--code", default=None, metavar="REF",
                     help="run every run (and resume) from a clean clone of this commit, tag or branch, made in "
                          "ROOT/.code/ (default: this working tree)")
+    ap.add_argument("--nice", type=int, default=None, metavar="N",
+                    help="run every run at nice N (0-19), each in a session of its own whose scheduler autogroup "
+                         "is lowered too: `nice -n 19` alone still gets an equal share against other sessions "
+                         "where the kernel has autogroups (torchrl_hcg/utils/priority.py)")
     ap.add_argument("--no-plot", action="store_true")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"],
                     help="where the grid's figures are logged (each run logs its own metrics)")
@@ -130,6 +134,8 @@ def main(argv=None) -> int:
         ap.error(str(err).replace("variants_only", "--variants-only"))
     if args.jobs is not None and args.jobs < 1:
         ap.error(f"--jobs must be >= 1, got {args.jobs}")
+    if args.nice is not None and not 0 <= args.nice <= 19:
+        ap.error(f"--nice {args.nice}: use an integer from 0 (normal priority) to 19 (idle CPU only)")
     for folder in args.estimate_from:
         if not Path(folder).is_dir():
             ap.error(f"--estimate-from {folder!r}: not a folder (a grid root or an export such as docs/runs/paper23)")
@@ -166,7 +172,7 @@ def main(argv=None) -> int:
         result = run_grid(runs, code.recipe if code is not None else RECIPE, overrides=args.overrides, jobs=args.jobs,
                           code=code,
                           grid_command=["python", "recipes/run_grid.py", *(sys.argv[1:] if argv is None else argv)],
-                          deadline=deadline, estimate=estimate if deadline is not None else None)
+                          deadline=deadline, estimate=estimate if deadline is not None else None, nice=args.nice)
     logging.info("grid: %d done, %d skipped (already finished), %d failed, %d deferred (would not finish within "
                  "--finish-within)", len(result["ok"]), len(result["skipped"]), len(result["failed"]),
                  len(result["deferred"]))

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from torchrl_hcg.utils.pinned_code import CODE, PinnedCode, check_run_code, record_run_code
 from torchrl_hcg.utils.plotting import read_metrics, run_folder
+from torchrl_hcg.utils.priority import lower_priority
 from torchrl_hcg.utils.provenance import PROVENANCE
 
 logger = logging.getLogger(__name__)
@@ -459,8 +460,15 @@ def run_grid(
     deadline: float | None = None,
     estimate: Callable[[GridRun], float | None] | None = None,
     code: PinnedCode | None = None,
+    nice: int | None = None,
 ) -> dict[str, list[GridRun]]:
     """Runs every unfinished run (``jobs`` at a time), resuming interrupted ones.
+
+    With ``nice`` (0-19), every run is started in a session of its own and run at that
+    priority, its session's scheduler autogroup included
+    (:func:`~torchrl_hcg.utils.priority.lower_priority`), so that it yields the CPU to the
+    processes of other sessions too, which ``nice -n 19`` alone does not do where the kernel
+    has autogroups.
 
     With a ``deadline`` (a ``time.time()``), a run is started only if ``estimate(run)``
     (its minutes left, asked when its turn comes, e.g. from :func:`estimate_minutes_left`)
@@ -489,6 +497,8 @@ def run_grid(
     """
     if deadline is not None and estimate is None:
         raise ValueError("run_grid(deadline=...) needs estimate=, the minutes a run has left")
+    if nice is not None and (isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19):
+        raise ValueError(f"run_grid(nice={nice!r}): use an integer from 0 (normal priority) to 19 (idle CPU only)")
     todo = [r for r in runs if not r.done]
     result: dict[str, list[GridRun]] = {"skipped": [r for r in runs if r.done], "ok": [], "failed": [],
                                         "deferred": []}
@@ -532,8 +542,15 @@ def run_grid(
                 if stopping.is_set():
                     return "failed", run
                 proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                        env=code.env(env) if code is not None else env)
+                                        env=code.env(env) if code is not None else env,
+                                        start_new_session=nice is not None)
                 live.add(proc)
+            if nice is not None:  # before its env workers start (python and torch take >= 1 s to import)
+                try:
+                    lower_priority(nice, pid=proc.pid, field="nice")
+                except OSError as err:  # it exited already; its exit status says why
+                    logger.warning("could not lower the priority of %s/%s/seed%d (%s)", run.task, run.method,
+                                   run.seed, err)
             try:
                 rc = proc.wait()
             finally:
