@@ -224,6 +224,32 @@ def test_density_impl_is_checked():
         HCGSampler(_stock_buffer()[2], density_impl="fast")
 
 
+@pytest.mark.parametrize("impl", ["quadratic", "cholesky32"])
+@pytest.mark.parametrize("weighting", ["ratio", "density"])
+def test_log_weights_in_chunks_are_the_same_bit_for_bit(impl, weighting):
+    """``density_chunk`` bounds the temporaries only: 2,050 rows in chunks of 7 (the last one
+    short), of 2,050 and of one row give the weights of one pass, bit for bit, and so the same draws."""
+    rb, sampler, index = _stock_buffer(alpha=-0.5)
+    sampler.weighting, sampler.density_impl = weighting, impl
+    rb.sample(1024)
+    _fit(sampler, index)
+    g = torch.Generator().manual_seed(3)
+    x = torch.cat([torch.randn(2000, 2, generator=g) * 0.5 + 0.5, torch.randn(50, 2, generator=g) * 30])
+    sampler.density_chunk = 10**9
+    whole = sampler.log_weights(x)
+    for chunk in (7, 2050, 1):
+        sampler.density_chunk = chunk
+        assert torch.equal(sampler.log_weights(x if chunk != 1 else x[:40]), whole if chunk != 1 else whole[:40])
+    sampler.density_chunk = 5
+    assert sampler.log_weights(x[:0]).shape == (0,)
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True])
+def test_density_chunk_is_checked(bad):
+    with pytest.raises(ValueError, match=rf"density_chunk must be an int >= 1, got {bad!r}"):
+        HCGSampler(_stock_buffer()[2], density_chunk=bad)
+
+
 # ---------------------------------------------------------------------- candidate_pool="pool" (issue 22)
 F, S = 8, 8  # future and stored candidates per row
 
@@ -423,14 +449,17 @@ def test_builder_wires_and_checks_candidate_pool():
     from torchrl_hcg.trainers.builder import validate_config
 
     cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "hcg", "size": 1000}, "model": {"hidden": [8]},
-           "hcg": {"candidate_pool": "pool", "pool_candidates": 3}}
+           "hcg": {"candidate_pool": "pool", "pool_candidates": 3, "density_chunk": 512}}
     trainer = build_trainer(cfg)
     try:
         sampler = trainer.replay_buffer.sampler
-        assert sampler.candidate_pool == "pool" and sampler.pool_candidates == 3
+        assert sampler.candidate_pool == "pool" and sampler.pool_candidates == 3 and sampler.density_chunk == 512
     finally:
         trainer.collector.shutdown()
     with pytest.raises(ValueError, match=r"candidate_pool='buffer' is unknown; expected one of \['future', 'pool'\]"):
         validate_config({**cfg, "hcg": {"candidate_pool": "buffer"}})
     with pytest.raises(ValueError, match=r"hcg\.pool_candidates=-2"):
         validate_config({**cfg, "hcg": {"pool_candidates": -2}})
+    with pytest.raises(ValueError, match=r"hcg\.density_chunk=0"):
+        validate_config({**cfg, "hcg": {"density_chunk": 0}})
+

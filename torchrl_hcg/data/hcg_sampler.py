@@ -73,6 +73,12 @@ class HCGSampler(HERSampler):
             differ by float32 rounding, so a draw differs only where a uniform falls within it
             of a cumulative weight: none of 1.6M SIR draws did on ``benchmarks/hcg_overhead.py``'s
             data (``docs/lab-notes.md``), but a seeded run is not guaranteed to repeat an older one.
+        density_chunk: :meth:`log_weights` evaluates at most this many candidates at a time
+            (default 16,384: the ``[chunk, K]`` float64 densities of K = 64 clusters take 8 MiB).
+            The same weights bit for bit at any value (every row is computed alone); it bounds
+            the temporaries, which for a block of 40 x 5,120 transitions with 17 pool candidates
+            were 1.8 GB each: allocated by ``mmap`` and faulted in page by page at every draw
+            (about 1.1M page faults and 4-5 s of system time a cycle, docs/lab-notes.md §13).
         achieved_goal_key: the stored post-step achieved goal ``ag_{t+1}`` (the candidates).
         observation_key, state_goal_key, desired_goal_key: the stored ``s_t``, ``g_s``
             (achieved goal of ``s_t``) and ``g``; ``None`` (default) takes the index's keys.
@@ -117,6 +123,7 @@ class HCGSampler(HERSampler):
         use_curriculum: bool = True,
         weighting: str = "ratio",
         density_impl: str = "quadratic",
+        density_chunk: int = 16384,
         candidate_pool: str = "future",
         pool_candidates: int = 8,
         achieved_goal_key: NestedKey = ("next", "achieved_goal"),
@@ -146,6 +153,9 @@ class HCGSampler(HERSampler):
         if density_impl not in COMPONENT_LOG_PROB_IMPLS:
             raise ValueError(f"density_impl must be one of {COMPONENT_LOG_PROB_IMPLS}, got {density_impl!r}.")
         self.density_impl = density_impl
+        if not isinstance(density_chunk, int) or isinstance(density_chunk, bool) or density_chunk < 1:
+            raise ValueError(f"density_chunk must be an int >= 1, got {density_chunk!r}.")
+        self.density_chunk = density_chunk
         if candidate_pool not in CANDIDATE_POOLS:
             raise ValueError(f"candidate_pool must be one of {CANDIDATE_POOLS}, got {candidate_pool!r}.")
         if not isinstance(pool_candidates, int) or isinstance(pool_candidates, bool) or pool_candidates < 0:
@@ -293,7 +303,17 @@ class HCGSampler(HERSampler):
         than about 700 nats below a row's best component are dropped; with weights >= 1e-30
         that changes no float32 weight); ``"cholesky32"`` is the float32 computation before
         17 Dec 2026 (two ``logsumexp``), whose draws it reproduces bit for bit.
+
+        The rows are evaluated ``density_chunk`` at a time (the same values: each row is
+        computed on its own), so the temporaries stay small and are reused.
         """
+        n, step = goal_features.shape[0], self.density_chunk
+        if n <= step:
+            return self._log_weights(goal_features)
+        return torch.cat([self._log_weights(goal_features[i:i + step]) for i in range(0, n, step)])
+
+    def _log_weights(self, goal_features: torch.Tensor) -> torch.Tensor:
+        """:meth:`log_weights` of one chunk of rows."""
         c = self.curriculum
         lp = c.component_log_probs(goal_features, impl=self.density_impl)  # [N, K]
         weights = [c.cluster_weights] if self.weighting == "density" else [c.cluster_weights, c.p_he]

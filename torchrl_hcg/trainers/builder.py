@@ -600,6 +600,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
             candidate_pool=h.candidate_pool,
             pool_candidates=h.pool_candidates,
             density_impl=h.density_impl,
+            density_chunk=h.density_chunk,
             curriculum=ClusterSkewedGMM(alpha=float(h.alpha), device=ctx["device"]),
         )
     else:

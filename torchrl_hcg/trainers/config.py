@@ -202,6 +202,8 @@ class HCGConfig:
     # SIR weights' Gaussian densities: quadratic (one float64 product, fast) | cholesky32 (the float32
     # computation before 17 Dec 2026, which reproduces earlier runs' draws bit for bit)
     density_impl: str = _f("quadratic", choices=COMPONENT_LOG_PROB_IMPLS)
+    # SIR candidates whose densities are evaluated at a time (bounds the temporaries; same weights at any value)
+    density_chunk: int = _f(16384, ge=1)
     # auto: bfloat16 on a CPU with native bf16, else float32
     neighbour_dtype: str = _f("auto", choices=NEIGHBOUR_DTYPES)
     candidate_factor: int = _f(4, ge=1)  # FAISS candidates per neighbour, reranked by Eq. 3
