@@ -76,9 +76,10 @@ class HCGSampler(HERSampler):
         density_chunk: :meth:`log_weights` evaluates at most this many candidates at a time
             (default 16,384: the ``[chunk, K]`` float64 densities of K = 64 clusters take 8 MiB).
             The same weights bit for bit at any value (every row is computed alone); it bounds
-            the temporaries, which for a block of 40 x 5,120 transitions with 17 pool candidates
-            were 1.8 GB each: allocated by ``mmap`` and faulted in page by page at every draw
-            (about 1.1M page faults and 4-5 s of system time a cycle, docs/lab-notes.md §13).
+            the temporaries (``N x 512`` bytes each in one pass). A ``scale=paper`` draw of 5,120
+            transitions weighs 87,040 pool candidates: 45 MB temporaries, mapped fresh by the
+            allocator and faulted in page by page at every draw (870k page faults and 2.3 s of
+            system time a cycle of 40 draws; ``benchmarks/sir_density.py``, docs/lab-notes.md §13).
         achieved_goal_key: the stored post-step achieved goal ``ag_{t+1}`` (the candidates).
         observation_key, state_goal_key, desired_goal_key: the stored ``s_t``, ``g_s``
             (achieved goal of ``s_t``) and ``g``; ``None`` (default) takes the index's keys.
