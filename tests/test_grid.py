@@ -344,7 +344,8 @@ def test_variants_only_plans_and_runs_the_variants_alone(tmp_path):
 
 def test_nice_runs_each_run_in_its_own_lowered_session(tmp_path):
     """``nice=`` lowers each run's nice value and, where the kernel has them, its session's autogroup,
-    and leaves the grid's own session (the caller's terminal) as it was; the run's children inherit it."""
+    and leaves the grid's own session (the caller's terminal) as it was; the run's children inherit it.
+    19, which any process may set, whatever nice value the test runs at."""
     from torchrl_hcg.utils.grid import run_grid
     from torchrl_hcg.utils.priority import autogroup_nice
 
@@ -354,20 +355,21 @@ def test_nice_runs_each_run_in_its_own_lowered_session(tmp_path):
         "from torchrl_hcg.utils.priority import autogroup_nice\n"
         "d = [a.split('=', 1)[1] for a in sys.argv if a.startswith('logger.run_dir=')][0].strip(\"'\")\n"
         "t = time.time()\n"
-        "while os.getpriority(os.PRIO_PROCESS, 0) == 0 and time.time() - t < 30: time.sleep(0.05)\n"
+        "lowered = lambda: os.getpriority(os.PRIO_PROCESS, 0) == 19 and autogroup_nice() in (None, 19)\n"
+        "while not lowered() and time.time() - t < 30: time.sleep(0.05)\n"
         "child = subprocess.run([sys.executable, '-c', 'import os; print(os.getpriority(os.PRIO_PROCESS, 0))'],\n"
         "                       capture_output=True, text=True).stdout.strip()\n"
         "pathlib.Path(d, 'seen.json').write_text(json.dumps(dict(nice=os.getpriority(os.PRIO_PROCESS, 0),\n"
         "    leader=os.getsid(0) == os.getpid(), group=autogroup_nice(), child=int(child))))\n")
     runs = plan_grid(tmp_path / "g", ["T"], ["her"], [0])
     ours = (os.getpriority(os.PRIO_PROCESS, 0), autogroup_nice())
-    result = run_grid(runs, recipe, nice=7, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    result = run_grid(runs, recipe, nice=19, env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert [r.method for r in result["ok"]] == ["her"]
     seen = json.loads((runs[0].run_dir / "seen.json").read_text())
-    assert seen["nice"] == 7 and seen["child"] == 7
+    assert seen["nice"] == 19 and seen["child"] == 19
     assert seen["leader"]  # a session of its own, so its autogroup is not the caller's
-    if ours[1] is not None:  # a kernel with scheduler autogroups
-        assert seen["group"] == 7
+    if ours[1] is not None:  # a kernel with scheduler autogroups (a new session's starts at 0)
+        assert seen["group"] == 19
     assert (os.getpriority(os.PRIO_PROCESS, 0), autogroup_nice()) == ours  # the caller's session untouched
     with pytest.raises(ValueError, match="nice=20"):
         run_grid(runs, recipe, nice=20)

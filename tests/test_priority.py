@@ -1,4 +1,8 @@
-"""Lowering a process's priority, its session's scheduler autogroup included."""
+"""Lowering a process's priority, its session's scheduler autogroup included.
+
+The tests lower to 19, which any process may do whatever nice value it runs at (``nice -n 19
+make test`` included); each lowered process runs in a session of its own, so the test
+runner's session keeps its priority."""
 import os
 import subprocess
 import sys
@@ -21,11 +25,11 @@ def _in_own_session(code: str) -> list[str]:  # so that the test's own session k
 def test_lower_priority_sets_the_nice_value_and_the_autogroup():
     nice, group, has_group = _in_own_session(
         "import os\nfrom torchrl_hcg.utils.priority import lower_priority, autogroup_nice\n"
-        "had = autogroup_nice() is not None\nr = lower_priority(11)\n"
+        "had = autogroup_nice() is not None\nr = lower_priority(19)\n"
         "print(os.getpriority(os.PRIO_PROCESS, 0), r['autogroup_nice'], had)")
-    assert nice == "11"
-    if has_group == "True":
-        assert group == "11"
+    assert nice == "19"
+    if has_group == "True":  # a new session's autogroup starts at nice 0: lower_priority set it
+        assert group == "19"
     else:
         assert group == "None"
 
@@ -33,17 +37,17 @@ def test_lower_priority_sets_the_nice_value_and_the_autogroup():
 def test_a_lower_value_than_the_current_one_is_kept_with_a_warning():
     nice, = _in_own_session(
         "import os\nfrom torchrl_hcg.utils.priority import lower_priority\n"
-        "os.setpriority(os.PRIO_PROCESS, 0, 15)\nlower_priority(3)\nprint(os.getpriority(os.PRIO_PROCESS, 0))")
-    assert nice == "15"
+        "os.setpriority(os.PRIO_PROCESS, 0, 19)\nlower_priority(3)\nprint(os.getpriority(os.PRIO_PROCESS, 0))")
+    assert nice == "19"
 
 
 def test_another_process_by_pid():
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"], start_new_session=True)
     try:
-        result = lower_priority(9, pid=child.pid)
-        assert os.getpriority(os.PRIO_PROCESS, child.pid) == 9 == result["nice"]
+        result = lower_priority(19, pid=child.pid)
+        assert os.getpriority(os.PRIO_PROCESS, child.pid) == 19 == result["nice"]
         if autogroup_nice(child.pid) is not None:
-            assert autogroup_nice(child.pid) == 9 == result["autogroup_nice"]
+            assert autogroup_nice(child.pid) == 19 == result["autogroup_nice"]
     finally:
         child.kill()
         child.wait()

@@ -68,10 +68,10 @@ def lower_priority(nice: int, *, pid: int = 0, field: str = "nice") -> dict[str,
     Examples:
         >>> import subprocess, sys
         >>> code = ("from torchrl_hcg.utils.priority import lower_priority; import os; "
-        ...         "print(lower_priority(5)['nice'], os.getpriority(os.PRIO_PROCESS, 0))")
+        ...         "print(lower_priority(19)['nice'], os.getpriority(os.PRIO_PROCESS, 0))")
         >>> subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
         ...                start_new_session=True).stdout.split()  # its own session: ours keeps its priority
-        ['5', '5']
+        ['19', '19']
         >>> lower_priority(20)
         Traceback (most recent call last):
         ...
