@@ -172,8 +172,14 @@ def test_point_mass_reward_matches_env():
     [(FetchReward(), 3), (HandReward(), 7), (HandReachReward(), 15), (PointMassReward(), 2)],
 )
 def test_shapes_dtypes_and_broadcasting(reward_fn, dim):
-    ag = torch.randn(4, 5, dim)
-    dg = torch.randn(5, dim)
+    g = torch.Generator().manual_seed(dim)
+    ag = torch.randn(4, 5, dim, generator=g)
+    dg = torch.randn(5, dim, generator=g)
+    if dim == 7:  # Hand goals carry a unit quaternion, as the env's do: for |q| < 1, q * conj(q) = |q|^2 < 1
+        # is a rotation of 2 acos(|q|^2) in the env's compute_reward too, so (ag, ag) would not succeed
+        # (unseeded, this test failed for about 9 % of draws)
+        ag[..., 3:] = torch.nn.functional.normalize(ag[..., 3:], dim=-1)
+        dg[..., 3:] = torch.nn.functional.normalize(dg[..., 3:], dim=-1)
     r = reward_fn(ag, dg)
     assert r.shape == (4, 5, 1) and r.dtype == torch.float32
     assert set(r.unique().tolist()) <= {-1.0, 0.0}
