@@ -1,4 +1,7 @@
 """Synthetic episodes whose values encode where they came from."""
+import subprocess
+import sys
+
 import torch
 from tensordict import TensorDict
 
@@ -59,3 +62,10 @@ def poison_second_collect(monkeypatch) -> None:
         return eps
 
     monkeypatch.setattr(ddpg_mod, "split_episodes", poisoned)
+
+
+def autogroup_writable() -> bool:
+    """Whether a process may set its session's autogroup nice here (a kernel or container may refuse)."""
+    out = subprocess.run([sys.executable, "-c", "open('/proc/self/autogroup', 'w').write('0')"],
+                         capture_output=True, start_new_session=True, timeout=60)
+    return out.returncode == 0

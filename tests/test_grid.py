@@ -368,7 +368,9 @@ def test_nice_runs_each_run_in_its_own_lowered_session(tmp_path):
     seen = json.loads((runs[0].run_dir / "seen.json").read_text())
     assert seen["nice"] == 19 and seen["child"] == 19
     assert seen["leader"]  # a session of its own, so its autogroup is not the caller's
-    if ours[1] is not None:  # a kernel with scheduler autogroups (a new session's starts at 0)
+    from helpers import autogroup_writable
+
+    if ours[1] is not None and autogroup_writable():  # a kernel with scheduler autogroups (a new session's starts at 0)
         assert seen["group"] == 19
     assert (os.getpriority(os.PRIO_PROCESS, 0), autogroup_nice()) == ours  # the caller's session untouched
     with pytest.raises(ValueError, match="nice=20"):

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import autogroup_writable
 
 from torchrl_hcg.utils.priority import autogroup_nice, lower_priority
 
@@ -28,7 +29,7 @@ def test_lower_priority_sets_the_nice_value_and_the_autogroup():
         "had = autogroup_nice() is not None\nr = lower_priority(19)\n"
         "print(os.getpriority(os.PRIO_PROCESS, 0), r['autogroup_nice'], had)")
     assert nice == "19"
-    if has_group == "True":  # a new session's autogroup starts at nice 0: lower_priority set it
+    if has_group == "True" and autogroup_writable():  # a new session's autogroup starts at 0: lower_priority set it
         assert group == "19"
     else:
         assert group == "None"
@@ -46,7 +47,7 @@ def test_another_process_by_pid():
     try:
         result = lower_priority(19, pid=child.pid)
         assert os.getpriority(os.PRIO_PROCESS, child.pid) == 19 == result["nice"]
-        if autogroup_nice(child.pid) is not None:
+        if autogroup_nice(child.pid) is not None and autogroup_writable():
             assert autogroup_nice(child.pid) == 19 == result["autogroup_nice"]
     finally:
         child.kill()
