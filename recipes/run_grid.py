@@ -49,6 +49,7 @@ from torchrl_hcg.utils.grid import (
 )
 from torchrl_hcg.utils.pinned_code import pin_code
 from torchrl_hcg.utils.plotting import load_runs, log_figures, plot_ablation, plot_curves
+from torchrl_hcg.utils.priority import valid_nice
 from torchrl_hcg.utils.provenance import cpu_info
 from torchrl_hcg.utils.signals import exit_on_termination
 
@@ -134,7 +135,7 @@ def main(argv=None) -> int:
         ap.error(str(err).replace("variants_only", "--variants-only"))
     if args.jobs is not None and args.jobs < 1:
         ap.error(f"--jobs must be >= 1, got {args.jobs}")
-    if args.nice is not None and not 0 <= args.nice <= 19:
+    if args.nice is not None and not valid_nice(args.nice):
         ap.error(f"--nice {args.nice}: use an integer from 0 (normal priority) to 19 (idle CPU only)")
     for folder in args.estimate_from:
         if not Path(folder).is_dir():

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import autogroup_writable
 
 from torchrl_hcg.utils.grid import plan_grid
 from torchrl_hcg.utils.plotting import load_runs
@@ -368,8 +369,6 @@ def test_nice_runs_each_run_in_its_own_lowered_session(tmp_path):
     seen = json.loads((runs[0].run_dir / "seen.json").read_text())
     assert seen["nice"] == 19 and seen["child"] == 19
     assert seen["leader"]  # a session of its own, so its autogroup is not the caller's
-    from helpers import autogroup_writable
-
     if ours[1] is not None and autogroup_writable():  # a kernel with scheduler autogroups (a new session's starts at 0)
         assert seen["group"] == 19
     assert (os.getpriority(os.PRIO_PROCESS, 0), autogroup_nice()) == ours  # the caller's session untouched

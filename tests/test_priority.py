@@ -29,10 +29,12 @@ def test_lower_priority_sets_the_nice_value_and_the_autogroup():
         "had = autogroup_nice() is not None\nr = lower_priority(19)\n"
         "print(os.getpriority(os.PRIO_PROCESS, 0), r['autogroup_nice'], had)")
     assert nice == "19"
-    if has_group == "True" and autogroup_writable():  # a new session's autogroup starts at 0: lower_priority set it
-        assert group == "19"
-    else:
+    if has_group != "True":
         assert group == "None"
+    elif autogroup_writable():  # a new session's autogroup starts at 0: lower_priority set it
+        assert group == "19"
+    else:  # the kernel refused the write: the autogroup stays as it was
+        assert group == "0"
 
 
 def test_a_lower_value_than_the_current_one_is_kept_with_a_warning():

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from torchrl_hcg.utils.pinned_code import CODE, PinnedCode, check_run_code, record_run_code
 from torchrl_hcg.utils.plotting import read_metrics, run_folder
-from torchrl_hcg.utils.priority import lower_priority
+from torchrl_hcg.utils.priority import lower_priority, valid_nice
 from torchrl_hcg.utils.provenance import PROVENANCE
 
 logger = logging.getLogger(__name__)
@@ -497,7 +497,7 @@ def run_grid(
     """
     if deadline is not None and estimate is None:
         raise ValueError("run_grid(deadline=...) needs estimate=, the minutes a run has left")
-    if nice is not None and (isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19):
+    if nice is not None and not valid_nice(nice):
         raise ValueError(f"run_grid(nice={nice!r}): use an integer from 0 (normal priority) to 19 (idle CPU only)")
     todo = [r for r in runs if not r.done]
     result: dict[str, list[GridRun]] = {"skipped": [r for r in runs if r.done], "ok": [], "failed": [],

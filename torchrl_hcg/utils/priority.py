@@ -48,6 +48,11 @@ def autogroup_nice(pid: int = 0) -> int | None:
         return None
 
 
+def valid_nice(nice: object) -> bool:
+    """Whether ``nice`` is a nice value this module sets: an int from 0 to 19 (not a bool)."""
+    return isinstance(nice, int) and not isinstance(nice, bool) and 0 <= nice <= 19
+
+
 def lower_priority(nice: int, *, pid: int = 0, field: str = "nice") -> dict[str, int | None]:
     """Run process ``pid`` (this one for 0) at ``nice``, also against the processes of other sessions.
 
@@ -77,7 +82,7 @@ def lower_priority(nice: int, *, pid: int = 0, field: str = "nice") -> dict[str,
         ...
         ValueError: nice: 20 is not allowed; use an integer from 0 (normal priority) to 19 (idle CPU only)
     """
-    if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
+    if not valid_nice(nice):
         raise ValueError(f"{field}: {nice!r} is not allowed; use an integer from 0 (normal priority) to 19 "
                          "(idle CPU only)")
     current = os.getpriority(os.PRIO_PROCESS, pid)
