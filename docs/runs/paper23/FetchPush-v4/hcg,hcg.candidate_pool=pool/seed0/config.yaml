@@ -1,7 +1,7 @@
 seed: 0
 device: cpu
 threads: 2
-resume: null
+resume: runs/FetchPush-v4/hcg,hcg.candidate_pool=pool/seed0
 overwrite: false
 env:
   name: FetchPush-v4
