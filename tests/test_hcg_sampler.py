@@ -353,6 +353,61 @@ def test_pool_sir_keeps_each_candidate_with_its_hand_computed_weight():
     assert abs(sum(shares.values()) - 1) < 1e-9
 
 
+def test_flat_weighting_keeps_the_pool_in_its_own_hand_computed_shares():
+    """``weighting="flat"`` ignores the curriculum: the same hand-set curriculum as above (which
+    keeps the original goal 43 % of the time) now keeps it at HER's 0.2 and every other of the
+    16 candidates at 0.8 / 16 = 0.05: future 8 x 0.05 = 0.4, stored desired and achieved 0.2 each."""
+    n, T_ = 8, 10
+    eps = _pool_episodes(n, T_)
+    eps["desired_goal"] = torch.zeros(n, T_, 2)
+    eps["next", "desired_goal"] = torch.zeros(n, T_, 2)
+    eps["next", "achieved_goal"] = torch.full((n, T_, 2), 100.0)
+    rb, sampler, index = _pool_setup(n=n, T_=T_, episodes=eps)
+    _two_gaussians(sampler)
+    sampler.weighting = "flat"
+    assert torch.equal(sampler.log_weights(torch.tensor([[0.0, 0.0], [100.0, 100.0]])), torch.zeros(2))
+    sampler._rng = torch.Generator().manual_seed(1)
+    B = 20_000
+    (ep, t), info = sampler.sample(rb.storage, B)
+    shares = sampler.source_fractions
+    # 5 standard deviations of a share near 0.2-0.4 at B = 20,000 are at most 0.018
+    for name, want in (("original", 0.2), ("future", 0.4), ("stored_desired", 0.2), ("stored_achieved", 0.2)):
+        assert abs(shares[name] - want) < 0.018, (name, shares)
+    # relabelled: the rows whose kept goal differs from the original, i.e. future and stored
+    # achieved goals (the stored desired goals equal the original one here): 0.4 + 0.2
+    assert abs(info["her_mask"].float().mean().item() - 0.6) < 0.018
+
+
+def test_flat_weighting_over_future_goals_is_uniform():
+    rb, sampler, index = _pool_setup(pool="future")
+    _fit(sampler, index)
+    sampler.weighting = "flat"
+    ep, t = torch.zeros(16_000, dtype=torch.long), torch.zeros(16_000, dtype=torch.long)
+    # from (e, t) = (0, 0) the kept goal ag_{t'+1} = (0, t' + 1) is HER future's: t' uniform in [0, 9]
+    goals = sampler.curriculum_goals(rb.storage, ep, t, 10)
+    counts = torch.bincount(goals[:, 1].long() - 1, minlength=10).float() / 16_000
+    assert bool(((counts - 0.1).abs() < 0.012).all()), counts  # 5 sd of 0.1 at 16,000 rows: 0.012
+
+
+def test_weighting_is_checked_and_wired():
+    from torchrl_hcg.trainers import build_trainer
+    from torchrl_hcg.trainers.builder import validate_config
+
+    index = ReplayNeighbourIndex(GoalNormalizer(2, 2), NeighbourIndex(num_clusters=2))
+    with pytest.raises(ValueError, match=r"weighting must be one of \('ratio', 'density', 'flat'\), got 'uniform'"):
+        HCGSampler(index, weighting="uniform")
+    cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "hcg", "size": 1000}, "model": {"hidden": [8]},
+           "hcg": {"candidate_pool": "pool", "weighting": "flat"}}
+    trainer = build_trainer(cfg)
+    try:
+        assert trainer.replay_buffer.sampler.weighting == "flat"
+    finally:
+        trainer.collector.shutdown()
+    expected = r"hcg\.weighting='uniform' is unknown; expected one of \['ratio', 'density', 'flat'\]"
+    with pytest.raises(ValueError, match=expected):
+        validate_config({**cfg, "hcg": {"weighting": "uniform"}})
+
+
 def test_pool_mask_is_chosen_not_original_and_rewards_are_recomputed():
     rb, sampler, index = _pool_setup()
     _fit(sampler, index)

@@ -20,6 +20,9 @@ logger = logging.getLogger(__name__)
 #: the relabelled rows only) or ``"pool"`` (every row: its original goal, its episode's future
 #: achieved goals and goals of other stored transitions, the pool ``p_ve`` counts)
 CANDIDATE_POOLS = ("future", "pool")
+#: ``HCGSampler(weighting=)``: the SIR weights, toward ``p_i`` (``ratio``), ``∝ p_i`` (``density``), or
+#: none (``flat``: every candidate alike, the pool's own make-up without the curriculum, a control)
+SIR_WEIGHTINGS = ("ratio", "density", "flat")
 #: the sources of a ``"pool"`` candidate, in candidate order (the index of ``source_fractions``)
 POOL_SOURCES = ("original", "future", "stored_desired", "stored_achieved")
 
@@ -65,8 +68,10 @@ class HCGSampler(HERSampler):
             transition (``>= 0``; default 8).
         curriculum: the :class:`~torchrl_hcg.data.ClusterSkewedGMM` (α lives there).
         use_curriculum: False turns the curriculum off (ablation): plain HER future goals.
-        weighting: SIR weights, ``"ratio"`` (toward ``p_i``, default) or ``"density"``
-            (``∝ p_i``), see :meth:`log_weights`.
+        weighting: SIR weights, ``"ratio"`` (toward ``p_i``, default), ``"density"``
+            (``∝ p_i``) or ``"flat"`` (all equal: the draw keeps a uniform candidate, under
+            ``"pool"`` the original goal at HER's ``1 - relabel_prob``; the control that
+            separates the pool's make-up from the curriculum's weighting), see :meth:`log_weights`.
         density_impl: how :meth:`log_weights` computes the Gaussians' densities:
             ``"quadratic"`` (default; float64, about 5 times faster) or ``"cholesky32"`` (the
             float32 computation before 17 Dec 2026: its SIR draws bit for bit). The weights
@@ -147,8 +152,8 @@ class HCGSampler(HERSampler):
         self.num_candidates = int(num_candidates)
         self.curriculum = curriculum if curriculum is not None else ClusterSkewedGMM()
         self.use_curriculum = use_curriculum
-        if weighting not in ("ratio", "density"):
-            raise ValueError(f"weighting must be 'ratio' or 'density', got {weighting!r}.")
+        if weighting not in SIR_WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {SIR_WEIGHTINGS}, got {weighting!r}.")
         self.weighting = weighting
         if density_impl not in COMPONENT_LOG_PROB_IMPLS:
             raise ValueError(f"density_impl must be one of {COMPONENT_LOG_PROB_IMPLS}, got {density_impl!r}.")
@@ -295,6 +300,7 @@ class HCGSampler(HERSampler):
         the same Gaussians weighted by the clusters of the hindsight experiences drawn so
         far (the proposal): resampling then moves the drawn goals toward ``p_{i+1}``.
         ``"density"``: ``log p_{i+1}(g̃)``, which also sharpens toward the GMM's modes.
+        ``"flat"``: zeros (the curriculum is not evaluated).
         Mixture weights are floored at ``1e-30`` (an empty cluster keeps a negligible share).
 
         With ``density_impl="quadratic"`` the component densities come from one float64
@@ -308,6 +314,8 @@ class HCGSampler(HERSampler):
         computed on its own), so the temporaries stay small and are reused.
         """
         n, step = goal_features.shape[0], self.density_chunk
+        if self.weighting == "flat":
+            return torch.zeros(n, dtype=torch.float32, device=goal_features.device)
         if n <= step:
             return self._log_weights(goal_features)
         return torch.cat([self._log_weights(goal_features[i:i + step]) for i in range(0, n, step)])

@@ -599,6 +599,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
             num_candidates=h.num_candidates,
             candidate_pool=h.candidate_pool,
             pool_candidates=h.pool_candidates,
+            weighting=h.weighting,
             density_impl=h.density_impl,
             density_chunk=h.density_chunk,
             curriculum=ClusterSkewedGMM(alpha=float(h.alpha), device=ctx["device"]),

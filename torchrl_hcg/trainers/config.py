@@ -35,7 +35,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from torchrl_hcg.data.curriculum import COMPONENT_LOG_PROB_IMPLS
-from torchrl_hcg.data.hcg_sampler import CANDIDATE_POOLS
+from torchrl_hcg.data.hcg_sampler import CANDIDATE_POOLS, SIR_WEIGHTINGS
 from torchrl_hcg.data.hcg_updater import P_VE_POINTS
 from torchrl_hcg.data.her import STRATEGIES
 from torchrl_hcg.modules import GOAL_INPUTS
@@ -199,6 +199,9 @@ class HCGConfig:
     # stored goals (the pool p_ve counts)
     candidate_pool: str = _f("future", choices=CANDIDATE_POOLS)
     pool_candidates: int = _f(8, ge=0)  # candidate_pool=pool: goals of uniformly drawn stored transitions per row
+    # SIR weights: ratio (toward p_i, Sec. 3.3) | density (proportional to p_i) | flat (none: the pool's own
+    # make-up, the control that separates it from the curriculum's weighting)
+    weighting: str = _f("ratio", choices=SIR_WEIGHTINGS)
     # SIR weights' Gaussian densities: quadratic (one float64 product, fast) | cholesky32 (the float32
     # computation before 17 Dec 2026, which reproduces earlier runs' draws bit for bit)
     density_impl: str = _f("quadratic", choices=COMPONENT_LOG_PROB_IMPLS)
