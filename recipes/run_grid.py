@@ -91,8 +91,11 @@ def main(argv=None) -> int:
                     help="runs at a time (default: as many as fit on the usable cores without oversubscription, "
                          "from the runs' threads and env workers)")
     ap.add_argument("--vary", nargs="*", default=[], metavar="KEY=V1,V2", help="one-at-a-time ablation values")
+    ap.add_argument("--combine", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="one more variant that sets all these overrides together, e.g. "
+                         "hcg.candidate_pool=pool hcg.weighting=flat (folder <method>,<k1>=<v1>,<k2>=<v2>)")
     ap.add_argument("--variants-only", action="store_true",
-                    help="run the --vary variants without the methods' default runs (done elsewhere)")
+                    help="run the --vary/--combine variants without the methods' default runs (done elsewhere)")
     ap.add_argument("--order", default=ORDERS[0], choices=ORDERS,
                     help="seeds: every method at seed 0 first, then seed 1, ... (a stopped grid stays comparable)")
     ap.add_argument("--status", action="store_true",
@@ -130,7 +133,7 @@ def main(argv=None) -> int:
         ap.error(str(err))
     try:
         runs = plan_grid(args.root, args.tasks, args.methods, args.seeds, vary=vary, order=args.order,
-                         variants_only=args.variants_only)
+                         variants_only=args.variants_only, combine=args.combine)
     except ValueError as err:
         ap.error(str(err).replace("variants_only", "--variants-only"))
     if args.jobs is not None and args.jobs < 1:

@@ -326,7 +326,7 @@ def test_variants_only_plans_and_runs_the_variants_alone(tmp_path):
         ("hcg,hcg.candidate_pool=pool", 0, ("hcg.candidate_pool=pool",)),
         ("hcg,hcg.candidate_pool=pool", 1, ("hcg.candidate_pool=pool",)),
     ]
-    with pytest.raises(ValueError, match="variants_only needs --vary values"):
+    with pytest.raises(ValueError, match="variants_only needs --vary or --combine values"):
         plan_grid(tmp_path, ["T"], ["her"], [0], vary={"hcg.candidate_pool": ["pool"]}, variants_only=True)
     with pytest.raises(ValueError, match="variants_only"):
         plan_grid(tmp_path, ["T"], ["hcg"], [0], variants_only=True)
@@ -340,7 +340,7 @@ def test_variants_only_plans_and_runs_the_variants_alone(tmp_path):
     assert "PointMassGoal-v0/hcg/seed0" in both.stdout
     bad = subprocess.run([*script[:7], "her", *script[8:], "--variants-only"], capture_output=True, text=True,
                          timeout=120)
-    assert bad.returncode != 0 and "--variants-only needs --vary values" in bad.stderr
+    assert bad.returncode != 0 and "--variants-only needs --vary or --combine values" in bad.stderr
 
 
 def test_nice_runs_each_run_in_its_own_lowered_session(tmp_path):
@@ -380,3 +380,50 @@ def test_nice_on_the_command_line_is_checked(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path),
                           "--nice", "25", "--status"], capture_output=True, text=True)
     assert out.returncode == 2 and "--nice 25: use an integer from 0 (normal priority) to 19" in out.stderr
+
+
+def test_combine_plans_one_variant_with_every_override(tmp_path):
+    """``--combine``: one variant setting several keys together (the pool arm's flat control),
+    for the methods all its keys apply to; bad pairs are refused naming the flag; Figure 3 reads
+    the folder as a value of its first key."""
+    from torchrl_hcg.utils.grid import parse_combine
+    from torchrl_hcg.utils.plotting import ablation_runs
+
+    pairs = ["hcg.candidate_pool=pool", "hcg.weighting=flat"]
+    runs = plan_grid(tmp_path, ["T"], ["her", "hcg"], [0, 1], variants_only=True, combine=pairs,
+                     vary={"hcg.candidate_pool": ["pool"]})
+    assert [(r.method, r.kind, r.seed, r.overrides) for r in runs] == [
+        ("hcg,hcg.candidate_pool=pool", "hcg", 0, ("hcg.candidate_pool=pool",)),
+        ("hcg,hcg.candidate_pool=pool,hcg.weighting=flat", "hcg", 0, tuple(pairs)),
+        ("hcg,hcg.candidate_pool=pool", "hcg", 1, ("hcg.candidate_pool=pool",)),
+        ("hcg,hcg.candidate_pool=pool,hcg.weighting=flat", "hcg", 1, tuple(pairs)),
+    ]
+    assert runs[1].run_dir == tmp_path / "T" / "hcg,hcg.candidate_pool=pool,hcg.weighting=flat" / "seed0"
+    # a key of another method: no method takes both, refused
+    with pytest.raises(ValueError, match=r"--combine hcg.weighting=flat ebp.energy=constant applies to none"):
+        plan_grid(tmp_path, ["T"], ["hcg", "ebp"], [0], combine=["hcg.weighting=flat", "ebp.energy=constant"])
+    # keys of no method section go with every method
+    assert [r.method for r in plan_grid(tmp_path, ["T"], ["her"], [0], variants_only=True,
+                                        combine=["trainer.batch_size=64", "seed_offset=1"])] == [
+        "her,trainer.batch_size=64,seed_offset=1"]
+    for bad in (["hcg.weighting"], ["hcg.weighting=flat,ratio"], ["=flat"]):
+        with pytest.raises(ValueError, match="--combine expects KEY=VALUE pairs with one value each"):
+            parse_combine(bad)
+    with pytest.raises(ValueError, match="--combine sets 'hcg.weighting' twice"):
+        parse_combine(["hcg.weighting=flat", "hcg.weighting=ratio"])
+    # Figure 3 over hcg.candidate_pool: the combined folder is one more curve, named by its folder
+    for m in ("hcg,hcg.candidate_pool=pool", "hcg,hcg.candidate_pool=pool,hcg.weighting=flat", "her"):
+        (tmp_path / "T" / m / "seed0").mkdir(parents=True, exist_ok=True)
+        (tmp_path / "T" / m / "seed0" / "metrics.jsonl").write_text(
+            json.dumps({"env_steps": 1, "eval/success_rate": 0.5}) + "\n")
+    assert list(ablation_runs(tmp_path, "hcg.candidate_pool")) == [
+        ("T", "hcg candidate_pool=pool"), ("T", "hcg candidate_pool=pool,hcg.weighting=flat"), ("T", "her")]
+    # the command line: --status lists the combined run; a bad pair is a usage error naming the flag
+    script = [sys.executable, str(ROOT / "recipes" / "run_grid.py"), "--root", str(tmp_path / "g"), "--tasks",
+              "PointMassGoal-v0", "--methods", "hcg", "--seeds", "0", "--variants-only", "--status", "--combine"]
+    out = subprocess.run([*script, *pairs], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    listed = [line.split()[0] for line in out.stdout.splitlines() if line.startswith("PointMassGoal-v0/")]
+    assert listed == ["PointMassGoal-v0/hcg,hcg.candidate_pool=pool,hcg.weighting=flat/seed0"]
+    bad = subprocess.run([*script, "hcg.weighting"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--combine expects KEY=VALUE pairs" in bad.stderr

@@ -92,6 +92,31 @@ def parse_vary(specs: Sequence[str]) -> dict[str, list[str]]:
     return out
 
 
+def parse_combine(pairs: Sequence[str]) -> tuple[str, ...]:
+    """``["hcg.candidate_pool=pool", "hcg.weighting=flat"]``: the ``KEY=VALUE`` overrides of one
+    combined variant, checked (one value each, no key twice).
+
+    Examples:
+        >>> parse_combine(["hcg.candidate_pool=pool", "hcg.weighting=flat"])
+        ('hcg.candidate_pool=pool', 'hcg.weighting=flat')
+        >>> try:
+        ...     parse_combine(["hcg.weighting=flat,ratio"])
+        ... except ValueError as err:
+        ...     print(str(err).split(";")[1])
+         got 'hcg.weighting=flat,ratio'
+    """
+    seen: set[str] = set()
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key or not value or "," in value:
+            raise ValueError("--combine expects KEY=VALUE pairs with one value each "
+                             f"(e.g. hcg.candidate_pool=pool hcg.weighting=flat); got {pair!r}")
+        if key in seen:
+            raise ValueError(f"--combine sets {key!r} twice: {list(pairs)}")
+        seen.add(key)
+    return tuple(pairs)
+
+
 def plan_grid(
     root: str | os.PathLike,
     tasks: Sequence[str],
@@ -100,6 +125,7 @@ def plan_grid(
     vary: Mapping[str, Sequence[str]] | None = None,
     order: str = "seeds",
     variants_only: bool = False,
+    combine: Sequence[str] = (),
 ) -> list[GridRun]:
     """Every run of the grid, laid out as ``root/<task>/<method>/seed<k>`` (what
     :func:`~torchrl_hcg.utils.plotting.load_runs` reads).
@@ -109,6 +135,9 @@ def plan_grid(
     ``cher.*`` to ``cher``, any other key to every method) gets a variant run in
     ``root/<task>/<method>,<key>=<value>/seed<k>``, next to the method's default run
     (``variants_only=True``: the variants alone, e.g. once the default runs are done elsewhere).
+    ``combine`` (``KEY=VALUE`` pairs, :func:`parse_combine`) adds one variant that sets them all,
+    for every method all its keys apply to, in ``root/<task>/<method>,<k1>=<v1>,<k2>=<v2>/seed<k>``
+    (read by Figure 3 as a value of its first key).
 
     ``order="seeds"`` (default) lists every method variant at the first seed before any
     run at the next seed, so a grid stopped part way holds a like-for-like comparison
@@ -125,6 +154,9 @@ def plan_grid(
         >>> [r.method for r in plan_grid("g", ["T"], ["hcg"], [0], vary={"hcg.bound_mode": ["max"]},
         ...                              variants_only=True)]
         ['hcg,hcg.bound_mode=max']
+        >>> [(r.method, r.overrides) for r in plan_grid("g", ["T"], ["her", "hcg"], [0], variants_only=True,
+        ...                                              combine=["hcg.candidate_pool=pool", "hcg.weighting=flat"])]
+        [('hcg,hcg.candidate_pool=pool,hcg.weighting=flat', ('hcg.candidate_pool=pool', 'hcg.weighting=flat'))]
     """
     if order not in ORDERS:
         raise ValueError(f"plan_grid order must be one of {ORDERS}, got {order!r}")
@@ -133,8 +165,15 @@ def plan_grid(
         for m in methods:
             if applies_to(key, m):
                 variants += [(f"{m},{key}={v}", m, (f"{key}={v}",)) for v in values]
+    pairs = parse_combine(combine)
+    if pairs:
+        keys = [p.partition("=")[0] for p in pairs]
+        applied = [m for m in methods if all(applies_to(k, m) for k in keys)]
+        if not applied:
+            raise ValueError(f"--combine {' '.join(pairs)} applies to none of the methods {list(methods)}")
+        variants += [(",".join([m, *pairs]), m, pairs) for m in applied]
     if variants_only and not variants:
-        raise ValueError("variants_only needs --vary values that apply to one of the methods "
+        raise ValueError("variants_only needs --vary or --combine values that apply to one of the methods "
                          f"{list(methods)}, got {dict(vary or {})}")
     if order == "seeds":
         cells = [(t, v, s) for t in tasks for s in seeds for v in variants]
