@@ -409,6 +409,8 @@ def test_combine_plans_one_variant_with_every_override(tmp_path):
     for bad in (["hcg.weighting"], ["hcg.weighting=flat,ratio"], ["=flat"]):
         with pytest.raises(ValueError, match="--combine expects KEY=VALUE pairs with one value each"):
             parse_combine(bad)
+    assert parse_combine(["model.hidden=[512,512]", "hcg.weighting=flat"]) == ("model.hidden=[512,512]",
+                                                                              "hcg.weighting=flat")
     with pytest.raises(ValueError, match="--combine sets 'hcg.weighting' twice"):
         parse_combine(["hcg.weighting=flat", "hcg.weighting=ratio"])
     # Figure 3 over hcg.candidate_pool: the combined folder is one more curve, named by its folder

@@ -94,7 +94,8 @@ def parse_vary(specs: Sequence[str]) -> dict[str, list[str]]:
 
 def parse_combine(pairs: Sequence[str]) -> tuple[str, ...]:
     """``["hcg.candidate_pool=pool", "hcg.weighting=flat"]``: the ``KEY=VALUE`` overrides of one
-    combined variant, checked (one value each, no key twice).
+    combined variant, checked (one value each, no key twice; a comma only inside a hydra list
+    or dict such as ``model.hidden=[512,512]``, not ``V1,V2`` as for ``--vary``).
 
     Examples:
         >>> parse_combine(["hcg.candidate_pool=pool", "hcg.weighting=flat"])
@@ -108,7 +109,7 @@ def parse_combine(pairs: Sequence[str]) -> tuple[str, ...]:
     seen: set[str] = set()
     for pair in pairs:
         key, sep, value = pair.partition("=")
-        if not sep or not key or not value or "," in value:
+        if not sep or not key or not value or ("," in value and value[0] not in "[{"):
             raise ValueError("--combine expects KEY=VALUE pairs with one value each "
                              f"(e.g. hcg.candidate_pool=pool hcg.weighting=flat); got {pair!r}")
         if key in seen:
