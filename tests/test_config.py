@@ -42,6 +42,12 @@ def test_recipe_yaml_adds_nothing_to_the_schema():
                      "trainer.epochs": 60, "trainer.updates_per_cycle": 50, "trainer.batch_size": 1024,
                      "trainer.test_episodes": 100, "trainer.eval_envs": 10, "trainer.eval_seed": 1_000_000,
                      "explore.noise_eps": 0.1, "explore.random_eps": 0.1}),
+    ("preset=mrl", {"model.layer_norm": True, "replay.kind": "her", "replay.actual_fraction": 0.5,
+                    "replay.actual_warm_up": 25_000, "trainer.epochs": 60, "trainer.updates_per_cycle": 50,
+                    "trainer.batch_size": 1024, "trainer.test_episodes": 100, "trainer.eval_envs": 10,
+                    "trainer.eval_seed": 1_000_000, "explore.noise_eps": 0.1, "explore.random_eps": 0.2,
+                    "explore.initial_random_steps": 10_000, "optim.action_l2": 0.01,
+                    "optim.target_update_every": 10}),
 ])
 def test_scale_presets_change_only_their_fields(scale, changed):
     cfg = _compose([scale if "=" in scale else f"scale={scale}"])  # a scale, or another group's option
@@ -94,6 +100,9 @@ def test_merge_fills_defaults_under_a_partial_config():
      r"cher\.lambda_reset='cycle' is unknown; expected one of \['never', 'epoch'\]"),
     ({"ebp": {"energy": "kinetic"}}, r"ebp\.energy='kinetic' is unknown"),
     ({"trainer": {"eval_seed": -1}}, r"trainer\.eval_seed=-1 is not allowed; expected a number >= 0\."),
+    ({"optim": {"target_update_every": 0}}, r"optim\.target_update_every=0 is not allowed; expected a number >= 1\."),
+    ({"explore": {"initial_random_steps": -1}}, r"explore\.initial_random_steps=-1 is not allowed"),
+    ({"replay": {"actual_warm_up": 2.5}}, r"Config field replay\.actual_warm_up: Value '2\.5' of type 'float'"),
     ({"envs": {"name": "FetchPush-v4"}}, r"Config field envs is unknown"),
 ])
 def test_bad_values_name_the_dotted_field_and_what_is_allowed(over, pattern):

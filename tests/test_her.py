@@ -304,3 +304,33 @@ def test_actual_fraction_checked_and_kept_in_state():
     assert state["actual_fraction"] == 0.5
     with pytest.raises(ValueError, match="actual_fraction 0.5, this sampler uses 0.0"):
         HERSampler("future").load_state_dict(state)
+
+
+def test_actual_warm_up_draws_plain_her_until_the_storage_holds_enough_transitions():
+    """mrl's future_warm_up: below ``actual_warm_up`` stored transitions the batches are plain
+    HER's bit for bit (nothing extra drawn); from there on those of the warm-up-less sampler."""
+    def buffers(seed):
+        made = []
+        for sampler in (HERSampler("future", 4), HERSampler("future", 4, actual_fraction=0.5, actual_warm_up=5 * T),
+                        HERSampler("future", 4, actual_fraction=0.5)):
+            made.append(make_episode_buffer(capacity=8 * T, horizon=T, sampler=sampler, batch_size=2048,
+                                            generator=torch.Generator().manual_seed(seed)))
+        return made
+
+    plain, warm, mixed = buffers(7)
+    for rb in (plain, warm, mixed):
+        rb.extend(_coded_with_goals(range(4)))  # 4 T transitions < 5 T: still warming up
+    a, b = plain.sample(), warm.sample()
+    assert torch.equal(a["her_goal"], b["her_goal"]) and torch.equal(a["observation"], b["observation"])
+    assert not bool((b["her_goal"][:, 0] >= 1000).any())  # no stored desired goal among them
+    plain, warm, mixed = buffers(8)
+    for rb in (plain, warm, mixed):
+        rb.extend(_coded_with_goals(range(5)))  # exactly 5 T: the warm-up is over
+    b, c = warm.sample(), mixed.sample()
+    assert torch.equal(b["her_goal"], c["her_goal"]) and torch.equal(b["her_mask"], c["her_mask"])
+    assert abs((b["her_goal"][:, 0] >= 1000).float().mean().item() - 0.5) < 0.05
+    with pytest.raises(ValueError, match="actual_warm_up must be an int >= 0, got -1"):
+        HERSampler("future", actual_warm_up=-1)
+    state = HERSampler("future", actual_fraction=0.5, actual_warm_up=25_000).state_dict()
+    with pytest.raises(ValueError, match="actual_warm_up 25000, this sampler uses 0"):
+        HERSampler("future", actual_fraction=0.5).load_state_dict(state)

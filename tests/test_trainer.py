@@ -191,3 +191,81 @@ def test_two_env_worker_processes():
         assert bool(st._storage["next", "done"][:4, -1].all())
     finally:
         trainer.collector.shutdown()
+
+
+def _acts_like(policy, episodes):
+    """Whether ``episodes``' actions are what the deterministic ``policy`` gives on their observations."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    td = episodes.exclude("action", "next").clone()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        return torch.allclose(policy(td)["action"], episodes["action"], atol=1e-5)
+
+
+@pytest.mark.parametrize("workers, collection", [(1, "sync"), pytest.param(2, "sync", marks=pytest.mark.slow),
+                                                 pytest.param(2, "overlap", marks=pytest.mark.slow)])
+def test_initial_random_steps_act_at_random_for_whole_cycles_then_the_actor(workers, collection):
+    """explore.initial_random_steps (mrl's initial_explore): with noise and random actions off,
+    a cycle collected while fewer steps were stored acts uniformly at random, the next ones are
+    the actor's actions exactly; a trainer resumed past the phase (its counters) acts with the
+    actor from its first cycle, also in worker processes (shared with the learner's module, or
+    their own copy under ``overlap``: the flag is sent with the weights)."""
+    import copy
+
+    steps = 2 * EASY["max_episode_steps"]  # one cycle of 2 episodes
+
+    def make():
+        cfg = _cfg(epochs=1, cycles_per_epoch=3, updates_per_cycle=0, test_episodes=1)
+        cfg["env"].update(num_workers=workers, collection=collection)
+        cfg["explore"] = {"noise_eps": 0.0, "random_eps": 0.0, "initial_random_steps": steps}
+        return build_trainer(cfg)
+
+    trainer = make()
+    try:
+        before = copy.deepcopy(trainer.policy)
+        first = trainer.collect()
+        assert trainer.counters.env_steps == steps and trainer.exploration.random_only
+        assert not _acts_like(before, first)
+        a = first["action"]
+        assert abs(a.mean().item()) < 0.1 and abs(a.std().item() - 3**-0.5) < 0.06  # U(-1, 1)
+        before = copy.deepcopy(trainer.policy)
+        second = trainer.collect()
+        assert not trainer.exploration.random_only and _acts_like(before, second)
+    finally:
+        trainer.collector.shutdown()
+    resumed = make()
+    try:
+        assert resumed.exploration.random_only  # built for a fresh run
+        resumed.counters.env_steps = steps  # as load_state_dict restores them
+        before = copy.deepcopy(resumed.policy)
+        assert _acts_like(before, resumed.collect())
+    finally:
+        resumed.collector.shutdown()
+
+
+def test_target_update_every_steps_the_targets_every_k_gradient_steps():
+    """optim.target_update_every=k: one polyak step after every k-th gradient step of the run
+    (2 and 4 of the first 5, then 6, 8, 10); default: one after each cycle's updates."""
+    for every, expected in ((2, [2, 3]), (None, [1, 1])):
+        cfg = _cfg(epochs=1, cycles_per_epoch=2, updates_per_cycle=5, batch_size=16, test_episodes=1)
+        cfg["optim"]["target_update_every"] = every
+        trainer = build_trainer(cfg)
+        try:
+            calls = []
+
+            def counted(step=trainer.target_updater.step, trainer=trainer, calls=calls):
+                calls.append(trainer.counters.grad_steps)
+                step()
+
+            trainer.target_updater.step = counted
+            counts = []
+            for _ in range(2):
+                trainer.collect()
+                n = len(calls)
+                trainer.update()
+                counts.append(len(calls) - n)
+            assert counts == expected, (every, calls)
+            if every:
+                assert calls == [2, 4, 6, 8, 10]
+        finally:
+            trainer.collector.shutdown()

@@ -86,7 +86,11 @@ class HERSampler(Sampler):
     goal of a uniformly drawn stored transition (an "actual" goal, mrl's ``futureactual``
     relabelling: ``replay_k=4, actual_fraction=0.5`` is its ``futureactual_2_2``, 0.4 future,
     0.4 actual and 0.2 original goals); 0 (default) draws nothing extra, so the batches are
-    those of plain HER bit for bit.
+    those of plain HER bit for bit. With ``actual_warm_up`` = N, batches drawn while the
+    storage holds fewer than N transitions take no actual goals (and draw nothing for them:
+    plain HER's batches bit for bit; mrl's ``future_warm_up``, which draws only future goals
+    for its first 25k steps). The normaliser's draws (:meth:`relabel_episodes`) do not look
+    at the storage and always mix them in.
 
     The goals and the relabelling mask are returned in the sampler's ``info`` (so a
     stock :class:`~torchrl.data.TensorDictReplayBuffer` writes them into the batch as
@@ -107,6 +111,8 @@ class HERSampler(Sampler):
             ``1 - 1/(1 + replay_k)`` (0.8 for the baselines value 4).
         actual_fraction: share of the hindsight goals replaced by stored desired goals
             (in ``[0, 1]``; see above).
+        actual_warm_up: stored transitions below which no actual goals are drawn (>= 0;
+            0, the default: from the first batch).
 
     Keyword Args:
         achieved_goal_key: the post-step achieved goal stored per transition.
@@ -142,6 +148,7 @@ class HERSampler(Sampler):
         mask_key: str = "her_mask",
         generator: torch.Generator | None = None,
         actual_fraction: float = 0.0,
+        actual_warm_up: int = 0,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"HER strategy must be one of {STRATEGIES}, got {strategy!r}.")
@@ -149,6 +156,9 @@ class HERSampler(Sampler):
             raise ValueError(f"replay_k must be >= 0, got {replay_k}.")
         if not 0.0 <= actual_fraction <= 1.0:
             raise ValueError(f"actual_fraction must be in [0, 1], got {actual_fraction}.")
+        if int(actual_warm_up) != actual_warm_up or actual_warm_up < 0:
+            raise ValueError(f"actual_warm_up must be an int >= 0, got {actual_warm_up!r}.")
+        self.actual_warm_up = int(actual_warm_up)
         self.strategy = strategy
         self.replay_k = float(replay_k)
         self.actual_fraction = float(actual_fraction)
@@ -229,6 +239,8 @@ class HERSampler(Sampler):
         """Hindsight goals for transitions ``(ep, t)`` read from ``storage``."""
         gep, gt = self.draw_goal_times(ep, t, num_episodes, horizon)
         goals = read_storage(storage, self.achieved_goal_key, (gep, gt))
+        if num_episodes * horizon < self.actual_warm_up:  # too few stored transitions yet: plain HER
+            return goals
         return self.with_actual_goals(
             goals, lambda index: read_storage(storage, self.desired_goal_key, index), num_episodes, horizon
         )
@@ -282,7 +294,8 @@ class HERSampler(Sampler):
         self._draws = threading.local()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"strategy": self.strategy, "replay_k": self.replay_k, "actual_fraction": self.actual_fraction}
+        return {"strategy": self.strategy, "replay_k": self.replay_k, "actual_fraction": self.actual_fraction,
+                "actual_warm_up": self.actual_warm_up}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         if state_dict.get("strategy", self.strategy) != self.strategy:
@@ -293,6 +306,11 @@ class HERSampler(Sampler):
             raise ValueError(
                 f"Sampler state is for actual_fraction {state_dict.get('actual_fraction', 0.0)!r}, this sampler "
                 f"uses {self.actual_fraction!r}."
+            )
+        if int(state_dict.get("actual_warm_up", 0)) != self.actual_warm_up:
+            raise ValueError(
+                f"Sampler state is for actual_warm_up {state_dict.get('actual_warm_up', 0)!r}, this sampler "
+                f"uses {self.actual_warm_up!r}."
             )
 
     def dumps(self, path: str | Path) -> None:

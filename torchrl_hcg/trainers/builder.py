@@ -445,6 +445,8 @@ def build_trainer(
         random_eps=cfg.explore.random_eps,
         max_action=max_action,
     )
+    # the first cycle's flag before any worker copies the policy (the trainer keeps it up to date)
+    exploration.random_only = int(cfg.explore.initial_random_steps) > 0
     behaviour = TensorDictSequential(actor, exploration)
     loop = LoopConfig(
         epochs=int(cfg.trainer.epochs),
@@ -454,6 +456,8 @@ def build_trainer(
         batch_size=int(cfg.trainer.batch_size),
         test_episodes=int(cfg.trainer.test_episodes),
         checkpoint_every=int(cfg.trainer.checkpoint_every),
+        initial_random_steps=int(cfg.explore.initial_random_steps),
+        target_update_every=None if cfg.optim.target_update_every is None else int(cfg.optim.target_update_every),
     )
     workers = int(cfg.env.num_workers)
     per_worker = int(cfg.env.envs_per_worker)
@@ -495,6 +499,7 @@ def build_trainer(
         device=device,
         collection=collection,
         collector_policy=collector_policy if own_copy else None,
+        exploration=exploration,
     )
 
 
@@ -529,6 +534,7 @@ def _her(cfg: Any, ctx: dict) -> dict:
         strategy=cfg.replay.strategy,
         replay_k=float(cfg.replay.replay_k),
         actual_fraction=float(cfg.replay.actual_fraction),
+        actual_warm_up=int(cfg.replay.actual_warm_up),
     )
     return _her_parts(cfg, ctx, sampler)
 

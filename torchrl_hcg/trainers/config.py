@@ -158,6 +158,8 @@ class ReplayConfig:
     # share of the hindsight goals that are stored desired goals of random transitions instead ("actual"
     # goals, mrl's futureactual: replay_k 4 with 0.5 is its futureactual_2_2); replay.kind=her only
     actual_fraction: float = _f(0.0, ge=0, le=1)
+    # no actual goals while the buffer holds fewer transitions than this (mrl's future_warm_up, 25k)
+    actual_warm_up: int = _f(0, ge=0)
     size: int = _f(1_000_000, ge=1)  # transitions (rounded down to whole episodes)
     storage: str = _f("tensor", choices=("tensor", "memmap"))  # tensor (RAM) | memmap (files in the run folder)
 
@@ -215,12 +217,16 @@ class OptimConfig:
     fused: bool | str = _f("auto", choices=("auto", True, False))
     compile: bool = False  # torch.compile the networks' calls and the Adam steps (measured slower on CPU)
     sample_block: bool = False  # draw a cycle's updates_per_cycle batches in one sample call (other draw order)
+    # one polyak step every this many gradient steps (mrl's target_network_update_freq); null: one per cycle
+    target_update_every: int | None = _f(None, ge=1)
 
 
 @dataclass
 class ExploreConfig:
     """Exploration of the training episodes (``explore.*``): Gaussian action noise and the
-    probability of a uniformly random action (baselines' ``noise_eps`` and ``random_eps``).
+    probability of a uniformly random action (baselines' ``noise_eps`` and ``random_eps``),
+    and an initial phase of uniformly random actions (mrl's ``initial_explore``; whole
+    cycles, while fewer than ``initial_random_steps`` env steps were collected).
 
     Example:
         >>> cfg = merge_config({})
@@ -235,6 +241,8 @@ class ExploreConfig:
 
     noise_eps: float = _f(0.2, ge=0)
     random_eps: float = _f(0.3, ge=0, le=1)
+    # collect with uniformly random actions while fewer env steps than this are stored (mrl's initial_explore)
+    initial_random_steps: int = _f(0, ge=0)
 
 
 @dataclass

@@ -21,6 +21,7 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_hcg.data.her import HERSampler
 from torchrl_hcg.envs.goal_env import env_rng_state, set_env_rng_state
+from torchrl_hcg.modules.exploration import GaussianEpsilonExploration
 from torchrl_hcg.modules.models import GoalNormalizer
 from torchrl_hcg.objectives.ddpg import GoalDDPGLoss
 from torchrl_hcg.trainers.checkpoint import (
@@ -130,6 +131,10 @@ class LoopConfig:
     test_episodes: int = 10
     norm_samples_per_episode: int | None = None  # None: T per episode, as baselines
     checkpoint_every: int = 1  # epochs; 0 disables
+    # collect with uniformly random actions while fewer env steps than this are stored (mrl's initial_explore)
+    initial_random_steps: int = 0
+    # one target update every this many gradient steps; None: once per cycle, after its updates (baselines)
+    target_update_every: int | None = None
 
     def validate(self) -> None:
         for name in ("epochs", "cycles_per_epoch", "episodes_per_cycle", "batch_size", "test_episodes"):
@@ -138,6 +143,11 @@ class LoopConfig:
                 raise ValueError(f"trainer.{name} must be a positive int, got {value!r}.")
         if self.updates_per_cycle < 0:
             raise ValueError(f"trainer.updates_per_cycle must be >= 0, got {self.updates_per_cycle}.")
+        if not isinstance(self.initial_random_steps, int) or self.initial_random_steps < 0:
+            raise ValueError(f"explore.initial_random_steps must be an int >= 0, got {self.initial_random_steps!r}.")
+        every = self.target_update_every
+        if every is not None and (not isinstance(every, int) or every <= 0):
+            raise ValueError(f"optim.target_update_every must be a positive int or null, got {every!r}.")
 
 
 @dataclass
@@ -381,9 +391,14 @@ class GoalDDPGTrainer:
         device: torch.device | str | None = None,
         collection: str = "sync",
         collector_policy: torch.nn.Module | None = None,
+        exploration: GaussianEpsilonExploration | None = None,
     ) -> None:
         self.config = config or LoopConfig()
         self.config.validate()
+        if self.config.initial_random_steps and exploration is None:
+            raise ValueError("initial_random_steps > 0 needs the collector policy's exploration module "
+                             "(exploration=GaussianEpsilonExploration(...)), whose random_only flag it sets.")
+        self.exploration = exploration
         if not 0.0 <= polyak < 1.0:
             raise ValueError(f"polyak must be in [0, 1), got {polyak}.")
         if collection not in COLLECTIONS:
@@ -466,7 +481,26 @@ class GoalDDPGTrainer:
         self._train_success = episodes.get(("next", "is_success"))[:, -1].float().mean().item()
         return episodes
 
+    def _set_exploration_phase(self) -> bool:
+        """``random_only`` on the exploration module while fewer than ``initial_random_steps``
+        env steps were collected (a no-op without the phase). Returns whether it changed."""
+        steps = self.config.initial_random_steps
+        if not steps:
+            return False
+        random_phase = self.counters.env_steps < steps
+        if self.exploration.random_only == random_phase:
+            return False
+        if not random_phase:
+            logger.info("initial random exploration over after %d env steps (explore.initial_random_steps=%d)",
+                        self.counters.env_steps, steps)
+        self.exploration.random_only = random_phase
+        return True
+
     def _next_batch(self) -> TensorDictBase:
+        # the learner's module first (an in-process collector reads it); a changed flag is sent to
+        # worker copies before they collect (a resumed run, or a built collector's first cycle)
+        if self._set_exploration_phase() and self.collection == "sync":
+            self.sync_policy()
         if self._pending_batch is not None:  # collected before a checkpoint, stored now
             batch, self._pending_batch = self._pending_batch, None
             return batch
@@ -555,12 +589,16 @@ class GoalDDPGTrainer:
             (out["loss_value"] + out["loss_actor"]).backward()
             self._optim_step()
             self.counters.grad_steps += 1
+            every = self.config.target_update_every
+            if every is not None and self.counters.grad_steps % every == 0:
+                self.target_updater.step()
             outs.append(out.detach())
             mask = batch.get(self.norm_sampler.mask_key, None)
             if mask is not None:
                 masks.append(mask)
         if n:
-            self.target_updater.step()
+            if self.config.target_update_every is None:
+                self.target_updater.step()
             # one conversion per cycle, not one per metric and step
             means = {
                 k: torch.stack([o[k] for o in outs]).float().nanmean().item()
@@ -576,6 +614,7 @@ class GoalDDPGTrainer:
         """Sends the new weights and normaliser statistics to the collector's workers
         (a no-op for an in-process collector, which uses the trainer's policy object): those
         of ``collector_policy`` when the collector holds its own copy of the policy."""
+        self._set_exploration_phase()  # sent with the weights to worker copies
         update = getattr(self.collector, "update_policy_weights_", None)
         if update is None:
             return

@@ -4,6 +4,9 @@
 # best_slide_config; mrl/replays/online_her_buffer.py), with the batch and width kept at what a
 # 2-core CPU can afford (docs/method.md "preset=fast" gives each choice and its source).
 # Status: a candidate; its Push runs (3 seeds to 300k, 100 test episodes) are not yet measured.
+# Left at baselines' values where mrl's benchmark differs (see preset=mrl, which takes them):
+# no initial random actions (mrl 10k steps), stored desired goals from the first batch (mrl after
+# 25k), action penalty 1.0 (mrl 0.01), one target step per cycle of 50 updates (mrl every 10).
 # A cycle is 2 episodes (100 env steps) and an epoch 50 cycles (5,000 steps): 60 epochs = 300k.
 model:
   layer_norm: true          # mrl: LayerNorm after each hidden layer
@@ -20,4 +23,4 @@ trainer:
   eval_seed: 1000000        # the same 100 test episodes at every evaluation
 explore:
   noise_eps: 0.1            # mrl action_noise 0.1
-  random_eps: 0.1           # mrl eexplore 0.1
+  random_eps: 0.1           # mrl eexplore 0.1 in protoge_config (its HER benchmark's best_slide_config: 0.2)
