@@ -95,3 +95,19 @@ def test_reach_table_counts_censored_seeds_as_ties():
     # except 2k, and sooner than never: P = (2 + 1 + 2) / 6
     assert cells(ebp)[2] == "3/3" and cells(ebp)[3].startswith("1500 [1000, 2000]")
     assert cells(ebp)[4].startswith(f"{5 / 6:.2f} [")
+
+
+def test_reach_table_gives_each_seeds_wall_minutes_when_logged():
+    from torchrl_hcg.utils.tables import reach_table_rows, wall_to_reach
+
+    def timed(*v, minutes_per_eval):
+        return [{**r, "wall_time": 60.0 * minutes_per_eval * (i + 1)} for i, r in enumerate(_rows(*v))]
+
+    # seed 0: 0.3 at 2k (20 min), 0.7 at 3k (30 min) -> 0.5 at 25 min; seed 1 never; seed 2: 0.5 at 1k (5 min)
+    runs = {("Push", "her"): [timed(0.1, 0.3, 0.7, minutes_per_eval=10), timed(0.1, 0.2, 0.3, minutes_per_eval=10),
+                              timed(0.5, 0.9, 1.0, minutes_per_eval=5)]}
+    head, rule, her = reach_table_rows(runs, 0.5, 3000, reps=50)
+    assert head.endswith("| wall min to 0.5 per seed |") and rule.count("---") == 6
+    assert her.endswith("| 25, –, 5 |")
+    assert wall_to_reach(runs[("Push", "her")][0], 0.5, budget=2000) is None  # 0.7 comes after the budget
+    assert wall_to_reach(_rows(0.9), 0.5, budget=1000) is None  # no wall_time logged

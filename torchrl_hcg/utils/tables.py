@@ -7,7 +7,8 @@ import numpy as np
 
 from torchrl_hcg.utils.plotting import curve_stats
 
-__all__ = ["budget_table", "interval_table_rows", "reach_table_rows", "seed_scores", "steps_to_reach", "window_table"]
+__all__ = ["budget_table", "interval_table_rows", "reach_table_rows", "seed_scores", "steps_to_reach", "wall_to_reach",
+           "window_table"]
 
 
 def _reached(rows: Sequence[dict], budget: float, x: str, y: str) -> bool:
@@ -237,6 +238,30 @@ def steps_to_reach(
     return float("inf") if _reached(rows, budget, x, y) else None
 
 
+def wall_to_reach(
+    rows: Sequence[dict],
+    threshold: float,
+    *,
+    budget: float,
+    x: str = "env_steps",
+    y: str = "eval/success_rate",
+) -> float | None:
+    """The ``wall_time`` (seconds) at which a run's success first reaches ``threshold``
+    within ``budget`` (of ``x``), interpolated linearly as :func:`steps_to_reach` does;
+    ``None`` if it does not reach it by then or logs no ``wall_time``.
+
+    Examples:
+        >>> rows = [{"env_steps": 100 * (i + 1), "wall_time": 60.0 * (i + 1), "eval/success_rate": s}
+        ...         for i, s in enumerate((0.1, 0.3, 0.7))]
+        >>> wall_to_reach(rows, 0.5, budget=300), wall_to_reach(rows, 0.5, budget=200)
+        (150.0, None)
+    """
+    timed = [r for r in rows if r.get(x) is not None and r[x] <= budget and r.get("wall_time") is not None]
+    if not any(r.get(y) is not None and r[y] >= threshold for r in timed):
+        return None
+    return steps_to_reach(timed, threshold, budget=float("inf"), x="wall_time", y=y)
+
+
 def reach_table_rows(
     runs: Mapping[tuple[str, str], Sequence[Sequence[dict]]],
     threshold: float,
@@ -253,7 +278,10 @@ def reach_table_rows(
     when most did not), and ``P(sooner than reference)``: the probability that a seed of
     the method reaches ``threshold`` in fewer steps than a seed of ``reference`` (seeds
     that never reach it tie at the budget; Mann-Whitney, bootstrap interval). Seeds that
-    stopped before ``budget`` without reaching it are left out.
+    stopped before ``budget`` without reaching it are left out. When the rows log
+    ``wall_time`` (the trainer's own seconds, without the time a run was stopped), a last
+    column gives each seed's wall-clock minutes to ``threshold``, interpolated like the steps
+    (``–`` for a seed that did not reach it within ``budget``).
 
     Examples:
         >>> rows = lambda *v: [{"env_steps": 100 * (i + 1), "eval/success_rate": s} for i, s in enumerate(v)]
@@ -268,9 +296,11 @@ def reach_table_rows(
     from torchrl_hcg.utils.stats import iqm, probability_of_improvement_ci, stratified_bootstrap_ci
 
     b = f"{budget / 1000:g}k"
+    timed = any("wall_time" in r for seeds in runs.values() for rows in seeds for r in rows)
     lines = [f"| task | method | seeds reaching {threshold:g} by {b} | env steps to {threshold:g} | "
-             + (f"P(sooner than {reference}) [95% CI] |" if reference else ""),
-             "|---|---|---|---|" + ("---|" if reference else "")]
+             + (f"P(sooner than {reference}) [95% CI] |" if reference else "")
+             + (f" wall min to {threshold:g} per seed |" if timed else ""),
+             "|---|---|---|---|" + ("---|" if reference else "") + ("---|" if timed else "")]
     steps = {k: np.array([v for v in (steps_to_reach(r, threshold, budget=budget, x=x, y=y) for r in seeds)
                           if v is not None]) for k, seeds in runs.items()}
 
@@ -295,5 +325,8 @@ def reach_table_rows(
                 # sooner = fewer steps: P(-X > -Y); never reached (inf) ties with never reached
                 p, lo, hi = probability_of_improvement_ci(-st, -ref, reps=reps)
                 line += f" {p:.2f} [{lo:.2f}, {hi:.2f}] |"
+        if timed:
+            minutes = [wall_to_reach(rows, threshold, budget=budget, x=x, y=y) for rows in runs[(task, method)]]
+            line += " " + ", ".join("–" if m is None else f"{m / 60:.0f}" for m in minutes) + " |"
         lines.append(line)
     return lines
