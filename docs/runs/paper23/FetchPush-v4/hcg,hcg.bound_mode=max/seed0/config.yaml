@@ -64,6 +64,7 @@ hcg:
   candidate_pool: future
   pool_candidates: 8
   density_impl: quadratic
+  density_chunk: 16384
   neighbour_dtype: auto
   candidate_factor: 4
   flat_max_size: 4096
