@@ -238,14 +238,8 @@ def steps_to_reach(
     return float("inf") if _reached(rows, budget, x, y) else None
 
 
-def wall_to_reach(
-    rows: Sequence[dict],
-    threshold: float,
-    *,
-    budget: float,
-    x: str = "env_steps",
-    y: str = "eval/success_rate",
-) -> float | None:
+def wall_to_reach(rows: Sequence[dict], threshold: float, *, budget: float, x: str = "env_steps",
+                  y: str = "eval/success_rate") -> float | None:
     """The ``wall_time`` (seconds) at which a run's success first reaches ``threshold``
     within ``budget`` (of ``x``), interpolated linearly as :func:`steps_to_reach` does;
     ``None`` if it does not reach it by then or logs no ``wall_time``.
