@@ -251,8 +251,7 @@ def wall_to_reach(rows: Sequence[dict], threshold: float, *, budget: float, x: s
         (150.0, None)
     """
     timed = [r for r in rows if r.get(x) is not None and r[x] <= budget and r.get("wall_time") is not None]
-    if not any(r.get(y) is not None and r[y] >= threshold for r in timed):
-        return None
+    # no wall-time budget: steps_to_reach's None is "not reached among these rows"
     return steps_to_reach(timed, threshold, budget=float("inf"), x="wall_time", y=y)
 
 
