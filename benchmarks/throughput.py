@@ -13,6 +13,9 @@ Ratios (ours / reference), each with a goal (issue 21):
                   >= 1.8 bf16 (only where the CPU has native bf16)
 (c) train loop    env steps/s of collect()+update() cycles over Stable-Baselines3
                   DDPG + HerReplayBuffer with matched settings.                    goal >= 2
+                  One row per --c-collection: sync (the exact loop, one core, as SB3) and
+                  overlap (env.collection=overlap: an env worker process collects the next
+                  cycle while the learner trains, so two cores).
 (d) samples/s     of the update at batch 256 and 5120, fp32-fast and bf16, over the plain
                   fp32 update at the same batch.                goal >= 1.0 fp32, >= 1.8 bf16
 (e) paper loop    env steps/s of collect()+update() at the paper's scale in one process (40
@@ -415,38 +418,63 @@ class PaperLoopBench:
 
 # ---------------------------------------------------------------------- (c) training loop
 class LoopBench:
-    """Ours: collect()+update() cycles (2 episodes, 40 updates). Reference: SB3 DDPG + HER."""
+    """Ours: collect()+update() cycles (2 episodes, 40 updates), one trainer per ``collections``
+    entry. Reference: SB3 DDPG + HER.
 
-    def __init__(self, env_id: str, sizes: Sizes, threads: int, optim: dict | None = None) -> None:
+    ``sync`` is the exact loop (collect, then train, in one process). ``overlap`` is
+    ``env.collection=overlap``: one env worker process collects the next cycle's episodes
+    while this process runs the 40 updates (weights one cycle behind), so it uses a second
+    core where SB3 and ``sync`` use one."""
+
+    def __init__(self, env_id: str, sizes: Sizes, threads: int, optim: dict | None = None,
+                 collections: tuple[str, ...] = ("sync",)) -> None:
         from torchrl_hcg.trainers import build_trainer
 
-        self.trainer = build_trainer(trainer_config(env_id, updates=40, optim=optim))
-        self.T = self.trainer.horizon
-        per_cycle = self.trainer.config.episodes_per_cycle * self.T
+        self.trainers = {}
+        for collection in collections:
+            cfg = trainer_config(env_id, updates=40, optim=optim)
+            cfg["env"]["collection"] = collection
+            self.trainers[collection] = build_trainer(cfg)
+        first = next(iter(self.trainers.values()))
+        self.T = first.horizon
+        per_cycle = first.config.episodes_per_cycle * self.T
         self.cycles = max(1, round(sizes.c_steps / per_cycle))
         self.steps = self.cycles * per_cycle
-        for _ in range(max(1, sizes.c_warm_episodes // self.trainer.config.episodes_per_cycle)):
-            self._cycle()
+        for tr in self.trainers.values():
+            for _ in range(max(1, sizes.c_warm_episodes // tr.config.episodes_per_cycle)):
+                self._cycle(tr)
         self.sb3 = self._make_sb3(env_id, sizes, threads)
-        # work done in the timed part only: (env steps, gradient steps) of ours and of SB3
-        self.work = {"ours": [0, 0], "sb3": [0, 0]}
+        # work done in the timed part only: (env steps, gradient steps) of each of ours and of SB3
+        self.work = {**{c: [0, 0] for c in self.trainers}, "sb3": [0, 0]}
 
-    def _cycle(self) -> None:
-        self.trainer.collect()
-        self.trainer.update()
+    @staticmethod
+    def _cycle(tr: Any) -> None:
+        tr.collect()  # overlap: waits for the episodes collected during the last update()
+        if tr.collection == "overlap":
+            tr.collect_ahead()  # the worker collects the next cycle's episodes ...
+        tr.update()  # ... while this process trains
 
-    def ours(self) -> float:
-        tr = self.trainer
+    def ours(self, collection: str) -> Callable[[], float]:
+        tr = self.trainers[collection]
 
-        def run() -> int:
-            s0, g0 = tr.counters.env_steps, tr.counters.grad_steps
-            for _ in range(self.cycles):
-                self._cycle()
-            self.work["ours"][0] += tr.counters.env_steps - s0
-            self.work["ours"][1] += tr.counters.grad_steps - g0
-            return tr.counters.env_steps - s0
+        def measure() -> float:
+            def run() -> int:
+                s0, g0 = tr.counters.env_steps, tr.counters.grad_steps
+                for _ in range(self.cycles):
+                    self._cycle(tr)
+                self.work[collection][0] += tr.counters.env_steps - s0
+                self.work[collection][1] += tr.counters.grad_steps - g0
+                return tr.counters.env_steps - s0
 
-        return timed(run)
+            return timed(run)
+
+        return measure
+
+    def close(self) -> None:
+        for tr in self.trainers.values():
+            if tr.collection == "overlap":
+                tr._drop_in_flight()
+            tr.collector.shutdown()
 
     def _make_sb3(self, env_id: str, sizes: Sizes, threads: int):
         import gymnasium
@@ -548,6 +576,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bf16", choices=("auto", "on", "off"), default="auto",
                    help="measure the bf16 modes: auto = only on a CPU with native bf16 (default)")
     p.add_argument("--c-mode", choices=sorted(MODES), default="fp32", help="update mode of ours in (c) (default fp32)")
+    p.add_argument("--c-collection", nargs="+", choices=("sync", "overlap"), default=["sync", "overlap"],
+                   help="env.collection of ours in (c), one row each (default: sync overlap; overlap collects "
+                        "in a second process, i.e. on a second core)")
     args = p.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -603,8 +634,9 @@ def main(argv: list[str] | None = None) -> int:
         if bf16:
             groups["update_5120"].cands["plain-bf16"] = b5120.ref_bf16
     if "c" in args.only and sb3_ok:
-        c = LoopBench(args.env, sizes, args.threads, optim=MODES[args.c_mode])
-        groups["train_loop"] = Group(c.ref, {"ours": c.ours}, sizes.repeats)
+        c = LoopBench(args.env, sizes, args.threads, optim=MODES[args.c_mode],
+                      collections=tuple(dict.fromkeys(args.c_collection)))
+        groups["train_loop"] = Group(c.ref, {col: c.ours(col) for col in c.trainers}, sizes.repeats)
     if "e" in args.only:
         e = PaperLoopBench(args.env, sizes, ["fp32"] + (["bf16"] if bf16 else []))
         loops = {m: e.ours(m) for m in e.trainers}
@@ -684,8 +716,11 @@ def main(argv: list[str] | None = None) -> int:
                     v["ref"], None, "plain PyTorch fp32", scale=batch, ratios=pairs[key]["plain-bf16"])
     if "train_loop" in results:
         v = results["train_loop"]
-        row("train_loop", f"(c) train loop env steps/s ({args.c_mode})", v["ours"], v["ref"], GOALS["train_loop"],
-            "SB3 DDPG + HerReplayBuffer", ratios=pairs["train_loop"]["ours"])
+        for col in c.trainers:
+            key = "train_loop" if col == "sync" else f"train_loop_{col}"
+            cores = "1 core" if col == "sync" else "2 cores"
+            row(key, f"(c) train loop env steps/s, {args.c_mode} {col} ({cores})", v[col], v["ref"],
+                GOALS["train_loop"], "SB3 DDPG + HerReplayBuffer, 1 core", ratios=pairs["train_loop"][col])
     if "paper_loop" in results:
         v = results["paper_loop"]
         row("paper_loop_fp32", "(e) paper-scale loop env steps/s, fp32", v["ref"], None, None,
@@ -697,11 +732,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"info: {name}: {median(xs):.1f}")
     if "train_loop" in groups:
         # sanity check that both loops did the same work: 40 gradient steps per 100 env steps
-        ours_ratio = c.work["ours"][1] / c.work["ours"][0]
-        sb3_ratio = c.work["sb3"][1] / c.work["sb3"][0]
-        print(f"info: (c) gradient steps per env step in the timed part: ours {ours_ratio:.3f}, SB3 {sb3_ratio:.3f}; "
-              f"torch threads at the end {torch.get_num_threads()}")
-        summary["train_loop"]["grad_steps_per_env_step"] = {"ours": ours_ratio, "sb3": sb3_ratio}
+        work = {k: g / e for k, (e, g) in c.work.items()}
+        print("info: (c) gradient steps per env step in the timed part: " + ", ".join(
+            f"{k} {v:.3f}" for k, v in work.items()) + f"; torch threads at the end {torch.get_num_threads()}")
+        for col in c.trainers:
+            key = "train_loop" if col == "sync" else f"train_loop_{col}"
+            if key in summary:
+                summary[key]["grad_steps_per_env_step"] = {"ours": work[col], "sb3": work["sb3"]}
+        c.close()
     if b256 is not None:
         err = q_error(b256.trainers["fp32"])
         summary["q_error_bf16"] = err
