@@ -99,6 +99,26 @@ def test_ebp_on_a_task_without_energy_names_the_field():
         build_trainer({"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "ebp", "size": 1000}})
 
 
+def test_ebp_include_first_reaches_the_energy():
+    import torch
+
+    from torchrl_hcg.trainers import build_trainer
+
+    # an object lifted by 0.04 at the first step, then at rest: E_1 = 9.81 * 0.04 + 0.5 * 1^2
+    ag = torch.zeros(1, 4, 3)
+    ag[0, 1:, 2] = 0.04
+    for include_first, expected in ((None, 0.5), (True, 0.5), (False, 0.0)):
+        cfg = {"env": {"name": "FetchPush-v4"}, "replay": {"kind": "ebp", "size": 500}, "model": {"hidden": [8]}}
+        if include_first is not None:
+            cfg["ebp"] = {"include_first": include_first}
+        trainer = build_trainer(cfg)
+        try:
+            # E_1 = 0.3924 + 0.5 = 0.8924 -> clipped to 0.5; E_2 - E_1 < 0, E_3 - E_2 = 0
+            assert trainer.replay_buffer.sampler.compute_energy(ag).item() == pytest.approx(expected, abs=1e-6)
+        finally:
+            trainer.collector.shutdown()
+
+
 def test_cher_selection_options_reach_the_sampler():
     from torchrl_hcg.trainers import build_trainer
 

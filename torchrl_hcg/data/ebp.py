@@ -70,6 +70,7 @@ def trajectory_energy(
     w_potential: float = 1.0,
     w_linear: float = 1.0,
     w_rotational: float = 1.0,
+    include_first: bool = True,
 ) -> torch.Tensor:
     r"""EBP's trajectory energy of ``n`` trajectories of achieved goals ``[n, L, G]``.
 
@@ -85,8 +86,10 @@ def trajectory_energy(
       ``r_t = q_{t−1}^{-1} ⊗ q_t`` (in ``[0, π]``; ``q`` and ``−q`` give the same angle);
       ``R_t = 0`` for ``"fetch"``,
     * ``E_t = w_potential · U_t + w_linear · K_t + w_rotational · R_t``,
-    * transition energy ``e_t = clip(E_t − E_{t−1}, 0, clip_energy)`` for ``t = 2 .. L-1``
-      (no upper clip when ``clip_energy`` is None),
+    * transition energy ``e_1 = clip(E_1, 0, clip_energy)`` and
+      ``e_t = clip(E_t − E_{t−1}, 0, clip_energy)`` for ``t = 2 .. L-1`` (no upper clip when
+      ``clip_energy`` is None): the EBP code's ``energy_transition``, whose first entry is
+      ``E_1`` itself (``baselines/her/replay_buffer.py``, ``store_episode``),
     * trajectory energy ``Σ_t e_t``.
 
     Args:
@@ -100,6 +103,9 @@ def trajectory_energy(
         mass, g, delta_t: object mass, gravity and the env's control step (EBP: 1, 9.81, 0.04).
         clip_energy: upper clip of each transition energy.
         w_potential, w_linear, w_rotational: weights of the three terms.
+        include_first: keep ``e_1`` (default, as the EBP code). ``False`` sums ``t = 2 .. L-1``
+            only, as this library did before 22 Dec 2026 (its committed EBP runs; on Fetch,
+            where the object rests at reset, ``e_1`` is about 1e-7 of an episode's 0.04-0.05).
 
     Returns:
         ``[n]`` trajectory energies (float32 for float32 inputs, computed in float64).
@@ -107,7 +113,9 @@ def trajectory_energy(
     Examples:
         >>> import torch
         >>> ag = torch.tensor([[[0.0, 0.0, 0.0], [0.04, 0.0, 0.0], [0.04, 0.0, 0.04]]])
-        >>> trajectory_energy(ag, family="fetch")  # U_2 = 9.81 * 0.04, K_1 = K_2 = 0.5
+        >>> trajectory_energy(ag, family="fetch")  # e_1 = E_1 = K_1 = 0.5, e_2 = U_2 = 9.81 * 0.04 -> 0.3924
+        tensor([0.8924])
+        >>> trajectory_energy(ag, family="fetch", include_first=False)
         tensor([0.3924])
     """
     _check_family(family)
@@ -129,7 +137,7 @@ def trajectory_energy(
         raise ValueError(f"clip_energy must be >= 0 or None, got {clip_energy}.")
     out_dtype = achieved_goals.dtype if achieved_goals.is_floating_point() else torch.float32
     n, length = achieved_goals.shape[:2]
-    if length < 3:  # fewer than two energy values: no transition energy
+    if length < (2 if include_first else 3):  # no transition energy
         return torch.zeros(n, dtype=out_dtype, device=achieved_goals.device)
     ag = achieved_goals.to(torch.float64)
     pos = ag[..., :3]
@@ -141,7 +149,10 @@ def trajectory_energy(
         quat = ag[..., 3:7]
         omega = _rotation_angle(quat[:, :-1], quat[:, 1:]) / delta_t
         energy = energy + w_rotational * 0.5 * omega.pow(2)
-    transition = (energy[:, 1:] - energy[:, :-1]).clamp_min(0.0)
+    transition = energy[:, 1:] - energy[:, :-1]
+    if include_first:
+        transition = torch.cat([energy[:, :1], transition], dim=1)
+    transition = transition.clamp_min(0.0)
     if clip_energy is not None:
         transition = transition.clamp_max(clip_energy)
     return transition.sum(-1).to(out_dtype)

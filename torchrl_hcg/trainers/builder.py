@@ -692,6 +692,7 @@ def _ebp(cfg: Any, ctx: dict) -> dict:
             clip_energy=cfg.ebp.clip_energy,
             temperature=float(cfg.ebp.temperature),
             replay_k=float(cfg.replay.replay_k),
+            energy_kwargs={"include_first": bool(cfg.ebp.include_first)},
         )
     except ValueError as err:
         raise ValueError(f"Config field replay.kind='ebp' with env.name={name!r}: {err}") from err

@@ -331,6 +331,9 @@ class EbpConfig:
     temperature: float = _f(1.0, ge=0)  # episodes drawn with p ~ E^(1/(temperature + 0.01))
     # trajectory: EBP's energy | constant: one energy for all (= HER, a check)
     energy: str = _f("trajectory", choices=EBP_ENERGIES)
+    # keep the first transition energy e_1 = clip(E_1) as the EBP code does; false: the sum from
+    # t = 2 only, the energy of this library's EBP runs before 22 Dec 2026 (docs/method.md)
+    include_first: bool = True
 
 
 @dataclass
