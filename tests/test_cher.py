@@ -281,3 +281,87 @@ def test_builder_restarts_lambda_every_epoch_on_request():
     cfg["cher"]["lambda_reset"] = "cycle"
     with pytest.raises(ValueError, match=r"cher\.lambda_reset='cycle' is unknown; expected one of \['never', 'epo"):
         validate_config(cfg)
+
+
+def _unit_proximity_buffer(sampler, batch_size=8, seed=0):
+    """Every candidate's proximity is 1: pre-step achieved goals 0, HER goals (1, 0),
+    stored desired goals (0, 1); so the greedy's weights are -λ exactly."""
+    from tensordict import TensorDict
+
+    rb = make_episode_buffer(capacity=100, horizon=5, sampler=sampler, batch_size=batch_size,
+                             generator=torch.Generator().manual_seed(seed))
+    her = torch.zeros(4, 5, 2)
+    her[..., 0] = 1.0
+    desired = torch.zeros(4, 5, 2)
+    desired[..., 1] = 1.0
+    obs = torch.arange(20.0).reshape(4, 5, 1)  # codes the stored transition
+    rb.extend(TensorDict({"observation": obs, "achieved_goal": torch.zeros(4, 5, 2), "desired_goal": desired,
+                          "next": {"achieved_goal": her}}, [4, 5]))
+    return rb
+
+
+def test_a_block_of_steps_is_one_selection_and_one_lambda_per_step(monkeypatch):
+    import torchrl_hcg.data.cher as cher
+
+    weights = []
+    real = cher.greedy_select
+
+    def spy(sim, w, k, **kwargs):
+        weights.append(w.clone())
+        return real(sim, w, k, **kwargs)
+
+    monkeypatch.setattr(cher, "greedy_select", spy)
+    sampler = CHERSampler(num_candidates=8, num_selected=4, lambda_growth=0.5, lambda_reset_every=3,
+                          step_batch_size=8)
+    rb = _unit_proximity_buffer(sampler)
+    batch = rb.sample(32)  # 4 steps of 8, as optim.sample_block draws a cycle
+    assert batch.shape == (32,)
+    # per step: groups_for(8) = 2 groups of 8 candidates -> 4; 4 steps: 8 groups, 64 candidates
+    w = weights[-1]
+    assert w.shape == (8, 8) and sampler.last_num_candidates == 64
+    # step i's two groups carry step i's λ: 1.5^0, 1.5^1, 1.5^2, then the restart: 1.5^0
+    assert torch.equal(w, -torch.tensor([1.0, 1.0, 1.5, 1.5, 2.25, 2.25, 1.0, 1.0]).unsqueeze(-1).expand(8, 8))
+    assert sampler.learning_step == 1 and sampler.last_lambda == 1.0
+    # the next call (one step) goes on from there, as after 4 single calls
+    rb.sample(8)
+    assert torch.equal(weights[-1], torch.full((2, 8), -1.5))
+    assert sampler.learning_step == 2
+    # a size that is not a multiple of step_batch_size is one step
+    rb.sample(12)
+    assert sampler.learning_step == 0  # step 2 was the last before the restart
+    with pytest.raises(ValueError, match="step_batch_size must be None or an integer >= 1, got 0"):
+        CHERSampler(step_batch_size=0)
+
+
+def test_a_block_keeps_each_steps_rows_in_its_slice():
+    # keeping every candidate (deterministic greedy), a block of m steps is HER's draw of m * B
+    # rows in draw order: step i's rows are its own candidates, in slice i
+    def draw(step_batch_size, sizes):
+        sampler = CHERSampler(num_candidates=4, num_selected=4, stochastic=False, step_batch_size=step_batch_size)
+        rb = _unit_proximity_buffer(sampler, seed=3)
+        return torch.cat([rb.sample(n)["observation"][:, 0] for n in sizes]), sampler
+
+    block, sampler = draw(8, [32])
+    single, _ = draw(None, [32])
+    assert sampler.learning_step == 4
+    assert torch.equal(block, single)
+    # and within a step nothing is reordered against the single-step call
+    one, _ = draw(8, [8])
+    assert torch.equal(one, draw(None, [8])[0])
+
+
+def test_block_sampling_trainer_counts_each_update_as_a_step():
+    from torchrl_hcg.trainers import build_trainer
+
+    cfg = {"env": {"name": "PointMassGoal-v0"}, "replay": {"kind": "cher", "size": 2000}, "model": {"hidden": [16]},
+           "optim": {"sample_block": True},
+           "trainer": {"epochs": 1, "cycles_per_epoch": 3, "updates_per_cycle": 5, "batch_size": 16,
+                       "test_episodes": 1}}
+    trainer = build_trainer(cfg)
+    try:
+        assert trainer.replay_buffer.sampler.step_batch_size == 16
+        trainer.collect()
+        trainer.update()  # one sample(5 * 16) call
+        assert trainer.replay_buffer.sampler.learning_step == 5
+    finally:
+        trainer.collector.shutdown()

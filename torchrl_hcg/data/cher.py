@@ -197,8 +197,9 @@ class CHERSampler(HERSampler):
       ``transitions['ag']``), entering with a minus sign: goals close to what was
       achieved are preferred, more and more as ``λ`` grows (facts.md's description of
       CHER's code: diversity − λ · proximity).
-    * ``learning_step`` counts this sampler's :meth:`sample` calls (one per gradient
-      step); the call with ``learning_step = s`` uses ``λ = (1 + lambda_growth)^s``.
+    * ``learning_step`` counts gradient steps: one per :meth:`sample` call, or ``m`` for a
+      call of ``m * step_batch_size`` rows; the step with ``learning_step = s`` uses
+      ``λ = (1 + lambda_growth)^s``.
 
     Groups (``grouped=True``, the default): a batch of 256 is 4 independent selections of
     64 out of 128 candidates, CHER's own selection size, solved together (batched
@@ -230,6 +231,13 @@ class CHERSampler(HERSampler):
             directed, no self edge).
         grouped: independent selections of ``num_candidates -> num_selected`` (default)
             instead of one selection over the whole batch's candidates.
+        step_batch_size: the batch of one gradient step, if a caller may draw several
+            steps' batches in one call (the trainer's ``optim.sample_block``: one
+            ``sample(40 * B)`` a cycle). A call of ``m * step_batch_size`` rows (``m > 1``)
+            is then ``m`` steps, as ``m`` calls of ``step_batch_size`` would be: ``m``
+            selections of their own, each with its step's ``λ``, ``learning_step``
+            advanced by ``m`` (restarts included), the rows of step ``i`` in slice ``i``.
+            Any other size is one step. ``None``: every call is one step.
         achieved_goal_key: post-step achieved goals, source of the HER goals.
         proximity_achieved_goal_key: achieved goal the proximity is measured to.
         desired_goal_key: stored goal of un-relabelled candidates.
@@ -265,6 +273,7 @@ class CHERSampler(HERSampler):
         symmetric: bool = True,
         self_similarity: bool = True,
         grouped: bool = True,
+        step_batch_size: int | None = None,
         achieved_goal_key: NestedKey = ("next", "achieved_goal"),
         proximity_achieved_goal_key: NestedKey = "achieved_goal",
         desired_goal_key: NestedKey = "desired_goal",
@@ -298,6 +307,9 @@ class CHERSampler(HERSampler):
         self.symmetric = bool(symmetric)
         self.self_similarity = bool(self_similarity)
         self.grouped = bool(grouped)
+        if step_batch_size is not None and (not isinstance(step_batch_size, int) or step_batch_size < 1):
+            raise ValueError(f"step_batch_size must be None or an integer >= 1, got {step_batch_size!r}.")
+        self.step_batch_size = step_batch_size
         self.proximity_achieved_goal_key = proximity_achieved_goal_key
         self.desired_goal_key = desired_goal_key
         self.learning_step = 0
@@ -329,9 +341,28 @@ class CHERSampler(HERSampler):
         groups, _, per_group = self.groups_for(batch_size)
         return groups * per_group
 
+    def steps_in(self, batch_size: int) -> int:
+        """How many gradient steps a :meth:`sample` call of ``batch_size`` rows counts as
+        (see ``step_batch_size``)."""
+        b = self.step_batch_size
+        if b is None or batch_size <= b or batch_size % b:
+            return 1
+        return batch_size // b
+
+    def _next_lambda(self) -> float:
+        """``λ`` of the current step; then advances ``learning_step`` (with its restart)."""
+        lam = self.current_lambda
+        self.learning_step += 1
+        if self.lambda_reset_every is not None and self.learning_step >= self.lambda_reset_every:
+            self.learning_step = 0  # the CHER code's per-epoch restart of its curriculum
+        return lam
+
     def sample(self, storage: Storage, batch_size: int) -> tuple[tuple[torch.Tensor, torch.Tensor], dict]:
         num_episodes, horizon = _episode_shape(storage)
-        groups, k, per_group = self.groups_for(batch_size)
+        steps = self.steps_in(batch_size)
+        per_step = batch_size // steps
+        groups_per_step, k, per_group = self.groups_for(per_step)
+        groups = steps * groups_per_step
         n = groups * per_group
         ep, t = self.draw_transitions(num_episodes, horizon, n)
         mask = self.draw_mask(n)
@@ -341,7 +372,12 @@ class CHERSampler(HERSampler):
         goals = torch.where(mask.unsqueeze(-1), her_goals, desired.to(her_goals.dtype))
         achieved = read_storage(storage, self.proximity_achieved_goal_key, (ep, t))
         proximity = (goals.float() - achieved.float()).norm(dim=-1)
-        lam = self.current_lambda
+        lams = [self._next_lambda() for _ in range(steps)]
+        if steps == 1:
+            lam = lams[0]
+        else:  # each step's groups with that step's λ
+            lam = torch.tensor(lams, dtype=proximity.dtype, device=proximity.device)
+            lam = lam.repeat_interleave(groups_per_step).unsqueeze(-1)
         sim = knn_similarity(
             goals.reshape(groups, per_group, -1), self.num_neighbours,
             symmetric=self.symmetric, self_similarity=self.self_similarity,
@@ -351,18 +387,16 @@ class CHERSampler(HERSampler):
             epsilon=self.epsilon, subset_size=self.subset_size, generator=self._generator(),
         )
         offsets = torch.arange(groups, device=picked.device).unsqueeze(-1) * per_group
-        # greedy order inside each group: the last group's latest picks are dropped first
-        sel = (picked + offsets).reshape(-1)[:batch_size].to(ep.device)
+        # greedy order inside each group: each step's last group's latest picks are dropped first
+        sel = (picked + offsets).reshape(steps, groups_per_step * k)[:, :per_step].reshape(-1).to(ep.device)
         # the kept set in draw order (the set is what CHER selects; its order is free): a
-        # selection that keeps every candidate then returns HER's batch unchanged
+        # selection that keeps every candidate then returns HER's batch unchanged. Step i's
+        # candidates precede step i + 1's, so the sort keeps step i's rows in slice i.
         sel = sel.sort().values
-        self.learning_step += 1
-        if self.lambda_reset_every is not None and self.learning_step >= self.lambda_reset_every:
-            self.learning_step = 0  # the CHER code's per-epoch restart of its curriculum
         self.last_num_candidates = n
-        self.last_lambda = lam
+        self.last_lambda = lams[0]
         self._last_stats = {
-            "cher/lambda": lam,
+            "cher/lambda": lams[0],
             "cher/proximity_selected": float(proximity[sel].mean()),
             "cher/proximity_candidates": float(proximity.mean()),
         }
@@ -394,5 +428,6 @@ class CHERSampler(HERSampler):
             f"{type(self).__name__}(replay_k={self.replay_k}, num_candidates={self.num_candidates}, "
             f"num_selected={self.num_selected}, num_neighbours={self.num_neighbours}, "
             f"learning_step={self.learning_step}, stochastic={self.stochastic}, subset_size={self.subset_size}, "
-            f"symmetric={self.symmetric}, self_similarity={self.self_similarity}, grouped={self.grouped})"
+            f"symmetric={self.symmetric}, self_similarity={self.self_similarity}, grouped={self.grouped}, "
+            f"step_batch_size={self.step_batch_size})"
         )

@@ -720,5 +720,7 @@ def _cher(cfg: Any, ctx: dict) -> dict:
         symmetric=bool(cfg.cher.symmetric),
         self_similarity=bool(cfg.cher.self_similarity),
         grouped=bool(cfg.cher.grouped),
+        # optim.sample_block draws a cycle's batches in one call: each batch stays one step
+        step_batch_size=int(cfg.trainer.batch_size),
     )
     return _her_parts(cfg, ctx, sampler)
