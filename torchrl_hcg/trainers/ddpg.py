@@ -344,7 +344,10 @@ class GoalDDPGTrainer:
         sample_block: draw the cycle's ``updates_per_cycle`` batches as one
             ``replay_buffer.sample(updates_per_cycle * batch_size)`` before the first
             gradient step and train on its consecutive slices. Same distribution, fewer
-            calls, but not the default's per-batch draw order (False, default).
+            calls, but not the default's per-batch draw order (False, default). A sampler
+            with per-step state must count the call as ``updates_per_cycle`` steps
+            (:class:`~torchrl_hcg.data.CHERSampler`'s ``step_batch_size``, which the
+            builder sets).
         compile: ``torch.compile`` the loss's network calls (forward and backward) and the
             two optimiser steps (see ``benchmarks/throughput.py`` for when it wins).
         device: the learner's device (networks, replay storage, loss); ``None`` (default) is
