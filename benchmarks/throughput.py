@@ -470,10 +470,15 @@ class LoopBench:
 
         return measure
 
+    @staticmethod
+    def key(collection: str) -> str:
+        """The summary key of a (c) row: ``train_loop`` for sync (as before the rows), else
+        ``train_loop_<collection>``."""
+        return "train_loop" if collection == "sync" else f"train_loop_{collection}"
+
     def close(self) -> None:
         for tr in self.trainers.values():
-            if tr.collection == "overlap":
-                tr._drop_in_flight()
+            tr._drop_in_flight()  # an overlapped batch still in flight (a no-op otherwise)
             tr.collector.shutdown()
 
     def _make_sb3(self, env_id: str, sizes: Sizes, threads: int):
@@ -717,9 +722,8 @@ def main(argv: list[str] | None = None) -> int:
     if "train_loop" in results:
         v = results["train_loop"]
         for col in c.trainers:
-            key = "train_loop" if col == "sync" else f"train_loop_{col}"
             cores = "1 core" if col == "sync" else "2 cores"
-            row(key, f"(c) train loop env steps/s, {args.c_mode} {col} ({cores})", v[col], v["ref"],
+            row(c.key(col), f"(c) train loop env steps/s, {args.c_mode} {col} ({cores})", v[col], v["ref"],
                 GOALS["train_loop"], "SB3 DDPG + HerReplayBuffer, 1 core", ratios=pairs["train_loop"][col])
     if "paper_loop" in results:
         v = results["paper_loop"]
@@ -736,9 +740,8 @@ def main(argv: list[str] | None = None) -> int:
         print("info: (c) gradient steps per env step in the timed part: " + ", ".join(
             f"{k} {v:.3f}" for k, v in work.items()) + f"; torch threads at the end {torch.get_num_threads()}")
         for col in c.trainers:
-            key = "train_loop" if col == "sync" else f"train_loop_{col}"
-            if key in summary:
-                summary[key]["grad_steps_per_env_step"] = {"ours": work[col], "sb3": work["sb3"]}
+            if c.key(col) in summary:
+                summary[c.key(col)]["grad_steps_per_env_step"] = {"ours": work[col], "sb3": work["sb3"]}
         c.close()
     if b256 is not None:
         err = q_error(b256.trainers["fp32"])
