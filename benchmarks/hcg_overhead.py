@@ -31,6 +31,7 @@ from pathlib import Path
 
 import faiss
 import torch
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _synthetic import random_walk_episodes  # noqa: E402
@@ -130,6 +131,14 @@ def _fill(trainer, n_episodes: int) -> None:
     trainer.normalizer.update_from(trainer.replay_buffer.sample(20_000))
 
 
+def _field(item: str) -> tuple[str, object]:
+    """``"bound_values=all"`` -> ``("bound_values", "all")``, the value read as YAML (``5`` a number)."""
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise SystemExit(f"--compare-hcg {item!r}: expected FIELD=VALUE, e.g. bound_values=all")
+    return key, yaml.safe_load(value)
+
+
 def _time_cycle(trainer) -> float:
     """Seconds per gradient step over one cycle (40 steps, one target update, hooks)."""
     t0 = time.perf_counter()
@@ -168,6 +177,9 @@ def _step_args(ap) -> None:
     ap.add_argument("--compare-previous", action="store_true",
                     help="(1) also times a third trainer computing HCG as before 17 Dec 2026 (SIR weights and "
                          "neighbour search), interleaved with the other two")
+    ap.add_argument("--compare-hcg", nargs="+", default=None, metavar="FIELD=VALUE",
+                    help="(1) also times an HCG trainer with these hcg.* settings (e.g. bound_values=all), "
+                         "interleaved with the others, and prints its ratio to the default HCG step")
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
                     help="optim.precision of both trainers (default fp32, the recipe's)")
 
@@ -197,6 +209,15 @@ def main() -> None:
         prev.hooks[0].index.rebuild(prev.replay_buffer)
         prev.loss.invalidate_cache()
         prev.hooks[0].update_curriculum()
+    other, other_name = None, None
+    if args.compare_hcg:
+        settings = dict(_field(item) for item in args.compare_hcg)
+        other_name = " ".join(f"hcg.{k}={v}" for k, v in settings.items())
+        other = _trainer("hcg", size, 0, {**extra, **settings}, batch=args.batch[0], optim=optim)
+        _fill(other, n_eps)
+        other.hooks[0].index.rebuild(other.replay_buffer)
+        other.loss.invalidate_cache()
+        other.hooks[0].update_curriculum()
     hook = hcg.hooks[0]
     idx = hook.index
     idx.index.search = args.search
@@ -215,7 +236,8 @@ def main() -> None:
 
     # (1) training step ratio at each batch size, interleaved
     rows = []
-    trainers = {"her": her, "hcg": hcg, **({"previous": prev} if prev is not None else {})}
+    trainers = {"her": her, "hcg": hcg, **({"previous": prev} if prev is not None else {}),
+                **({"other": other} if other is not None else {})}
     for b in args.batch:
         times = {name: [] for name in trainers}
         for t in trainers.values():
@@ -228,6 +250,9 @@ def main() -> None:
         rows.append((f"(1) HCG step / HER step, batch {b}", m["hcg"] / m["her"], "<= 1.5", m["hcg"] / m["her"] <= 1.5,
                      f"HCG {m['hcg'] * 1e3:.1f} ms, HER {m['her'] * 1e3:.1f} ms per gradient step "
                      f"(median of {repeats} cycles of 40)"))
+        if other is not None:
+            rows.append((f"(1) HCG with {other_name} / HER, batch {b}", m["other"] / m["her"], "info", True,
+                         f"{m['other'] * 1e3:.1f} ms per step; default HCG / this: {m['hcg'] / m['other']:.3f}"))
         if prev is not None:
             rows.append((f"(1) as before 17 Dec / HER, batch {b}", m["previous"] / m["her"], "info", True,
                          f"{m['previous'] * 1e3:.1f} ms per step; HCG now / before: {m['hcg'] / m['previous']:.3f}"))

@@ -75,3 +75,14 @@ def autogroup_writable() -> bool:
     out = subprocess.run([sys.executable, "-c", "open('/proc/self/autogroup', 'w').write('0')"],
                          capture_output=True, start_new_session=True, timeout=SUBPROCESS_TIMEOUT)
     return out.returncode == 0
+
+
+def same_history(h0: list[dict], h1: list[dict]) -> bool:
+    """Two runs' histories hold the same keys and values, a NaN equal to a NaN (a diagnostic with
+    nothing to average in an epoch, such as ``train/hcg/unfamiliar_bound_gap``, is NaN)."""
+    def same(a, b) -> bool:
+        both_nan = isinstance(a, float) and isinstance(b, float) and a != a and b != b
+        return both_nan or a == b
+
+    return len(h0) == len(h1) and all(
+        r0.keys() == r1.keys() and all(same(r0[k], r1[k]) for k in r0) for r0, r1 in zip(h0, h1))

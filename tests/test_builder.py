@@ -41,6 +41,8 @@ def _cfg(**over):
         ({"model__goal_input": "relatve"}, r"model\.goal_input='relatve' is unknown; expected one of"),
         ({"hcg__bound_mode": "min"}, r"hcg\.bound_mode='min' is unknown; expected one of \['replace', 'max'\]"),
         ({"hcg__neighbour_dtype": "fp16"}, r"hcg\.neighbour_dtype='fp16' is unknown"),
+        ({"hcg__bound_values": "some"},
+         r"hcg\.bound_values='some' is unknown; expected one of \['unfamiliar', 'all'\]"),
         ({"env__num_workers": 2, "trainer__episodes_per_cycle": 3},
          r"episodes_per_cycle=3 must be a multiple of env\.num_workers=2"),
         ({"env__name": "Pendulum-v1"}, r"env\.name='Pendulum-v1'.*expected observation keys"),
@@ -185,6 +187,19 @@ def test_eps2_is_tied_to_eq5_unless_given(hcg, expected):
     trainer = build_trainer(cfg)
     try:
         assert trainer.loss.value_estimator.eps2 == pytest.approx(expected)
+    finally:
+        trainer.collector.shutdown()
+
+
+@pytest.mark.parametrize("value", ["unfamiliar", "all"])
+def test_bound_values_reaches_the_estimator(value):
+    from torchrl_hcg.trainers import build_trainer
+
+    cfg = _cfg(replay__kind="hcg", model__hidden=[8], trainer__updates_per_cycle=1, trainer__cycles_per_epoch=1)
+    cfg["hcg"] = {**cfg.get("hcg", {}), "bound_values": value}
+    trainer = build_trainer(cfg)
+    try:
+        assert trainer.loss.value_estimator.bound_values == trainer.loss.bound_values == value
     finally:
         trainer.collector.shutdown()
 

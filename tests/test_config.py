@@ -9,6 +9,7 @@ from omegaconf import OmegaConf
 
 from torchrl_hcg.data.hcg_sampler import CANDIDATE_POOLS
 from torchrl_hcg.objectives.bounds import BOUND_MODES, FAMILIARITY_RULES
+from torchrl_hcg.objectives.value import BOUND_VALUES
 from torchrl_hcg.trainers import validate_config
 from torchrl_hcg.trainers.config import HCGConfig, RecipeConfig, check_fields, merge_config, register_configs
 
@@ -83,6 +84,7 @@ def test_defaults_pass_their_own_checks_and_choices_are_the_modules():
     assert meta["bound_mode"]["choices"] == BOUND_MODES
     assert meta["familiarity"]["choices"] == FAMILIARITY_RULES
     assert meta["candidate_pool"]["choices"] == CANDIDATE_POOLS
+    assert meta["bound_values"]["choices"] == BOUND_VALUES
 
 
 def test_merge_fills_defaults_under_a_partial_config():

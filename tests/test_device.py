@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from helpers import same_history
 
 from torchrl_hcg.objectives.ddpg import resolve_precision
 from torchrl_hcg.objectives.hcg import resolve_neighbour_dtype
@@ -110,7 +111,7 @@ def test_device_defaults_to_cpu_and_a_cpu_run_is_reproducible(kind):
     p0, h0, s0 = _run(without)
     p1, h1, s1 = _run(_cfg(kind, device="cpu"))
     assert p0.keys() == p1.keys() and all(torch.equal(p0[k], p1[k]) for k in p0)
-    assert len(h0) == 1 and h0 == h1
+    assert len(h0) == 1 and same_history(h0, h1)
     assert s0.shape == s1.shape and (s0 == s1).all()
 
 
@@ -118,7 +119,7 @@ def test_device_defaults_to_cpu_and_a_cpu_run_is_reproducible(kind):
 def test_device_auto_without_cuda_is_the_cpu_run():
     p0, h0, _ = _run(_cfg("her"))
     p1, h1, _ = _run(_cfg("her", device="auto"))
-    assert all(torch.equal(p0[k], p1[k]) for k in p0) and h0 == h1
+    assert all(torch.equal(p0[k], p1[k]) for k in p0) and same_history(h0, h1)
 
 
 # ---------------------------------------------------------------------- where tensors live

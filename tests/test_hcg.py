@@ -32,7 +32,8 @@ class LinearCritic(nn.Module):
         return self.w * (-obs[..., :1] + a[..., :1])
 
 
-def _loss(eps2, lipschitz, use_bound=True, bound_mode="replace", familiarity="threshold", min_neighbours=1):
+def _loss(eps2, lipschitz, use_bound=True, bound_mode="replace", familiarity="threshold", min_neighbours=1,
+          bound_values="unfamiliar"):
     keys = ["observation", "desired_goal", "achieved_goal"]
     actor = TensorDictModule(ZeroActor(), in_keys=keys, out_keys=["action"])
     critic = TensorDictModule(LinearCritic(), in_keys=[*keys, "action"], out_keys=["state_action_value"])
@@ -48,7 +49,7 @@ def _loss(eps2, lipschitz, use_bound=True, bound_mode="replace", familiarity="th
     index.version += 1
     loss = HCGDDPGLoss(actor, critic, index, gamma=GAMMA, lipschitz=lipschitz, eps2=eps2, use_bound=use_bound,
                        action_l2=0.0, bound_mode=bound_mode, familiarity=familiarity,
-                       min_neighbours=min_neighbours)
+                       min_neighbours=min_neighbours, bound_values=bound_values)
     return loss
 
 
@@ -72,7 +73,44 @@ def test_unfamiliar_state_uses_lipschitz_bound():
     assert target.tolist() == pytest.approx([-3.25])
     assert info["hcg/replaced_fraction"].item() == 1.0
     assert info["hcg/mean_F"].item() == pytest.approx(2.0)
-    assert info["hcg/bound_gap"].item() == pytest.approx(-2.5 - -2.0)
+    assert info["hcg/unfamiliar_bound_gap"].item() == pytest.approx(-2.5 - -2.0)
+    assert "hcg/bound_gap" not in info  # logged with bound_values="all" only
+    info = _loss(eps2=3.0, lipschitz=2.0, bound_values="all").value_target(_batch([2.0]))[1]
+    assert info["hcg/bound_gap"].item() == info["hcg/unfamiliar_bound_gap"].item() == pytest.approx(-0.5)
+
+
+def test_bound_values_unfamiliar_computes_q_of_actions_only_where_the_bound_acts():
+    # next states s=2 (neighbours P1, P2) and s=1.8 (P1 d=0.7, P2 d=0.3+0.2=0.5); Q'(s, pi) = -s.
+    # s=2: F = 1/max(0.5, 0.5) = 2; s=1.8: F = 1/max(|-1.8+2.5|, |-1.8+1.5|) = 1/0.7 = 1.43.
+    # eps2 = 1.5 flags s=1.8 alone: its bound max(-1.5 - 2*0.7, -2.5 - 2*0.5) = -2.9, target -1 + 0.9*-2.9;
+    # s=2 keeps -1 + 0.9*-2 = -2.8
+    batch = _batch([2.0, 1.8])
+    expected = [-2.8, -1 + GAMMA * -2.9]
+    for mode in ("unfamiliar", "all"):
+        loss = _loss(eps2=1.5, lipschitz=2.0, bound_values=mode)
+        target, info = loss.value_target(batch)
+        assert target.tolist() == pytest.approx(expected), mode
+        assert info["hcg/unfamiliar_fraction"].item() == 0.5
+        assert info["hcg/unfamiliar_bound_gap"].item() == pytest.approx(-2.9 - -1.8)
+        est = loss.value_estimator
+        assert est.cached[:2].all() and not est.cached[2]  # Q'(s_i, pi(s_i)) of both neighbours (F)
+        # Q'(s_i, a_i): both neighbours are s=1.8's, so both are computed either way ...
+        assert est.cached_action[:2].all()
+        terms = loss.bound_terms(batch)
+        if mode == "unfamiliar":  # ... but s=2's bound is not: -inf, and no bound_gap over it
+            assert terms["bound"][0].item() == float("-inf") and "hcg/bound_gap" not in info
+        else:  # max(-1.5 - 2*0.5, -2.5 - 2*0.7) = -2.5
+            assert terms["bound"][0].item() == pytest.approx(-2.5)
+            assert info["hcg/bound_gap"].item() == pytest.approx(((-2.5 + 2.0) + (-2.9 + 1.8)) / 2)
+    # a familiar batch computes no Q'(s_i, a_i) at all by default
+    loss = _loss(eps2=1.0, lipschitz=2.0)
+    loss.value_target(_batch([2.0]))
+    assert loss.value_estimator.cached[:2].all() and not loss.value_estimator.cached_action.any()
+    loss = _loss(eps2=1.0, lipschitz=2.0, bound_values="all")
+    loss.value_target(_batch([2.0]))
+    assert loss.value_estimator.cached_action[:2].all()
+    with pytest.raises(ValueError, match=r"bound_values must be one of \['unfamiliar', 'all'\], got 'some'"):
+        _loss(eps2=1.0, lipschitz=2.0, bound_values="some")
 
 
 def test_bound_mode_max_only_raises_the_value():
@@ -115,6 +153,9 @@ def test_bound_switch_off_and_cache():
     assert q_pi.tolist() == [-2.5, -1.5] and q_a.tolist() == [-1.5, -2.5]
     cached = loss.value_estimator.cached
     assert bool(cached[:2].all()) and not bool(cached[2])
+    q_pi, q_a = loss.neighbour_values(torch.tensor([2]), with_action=False)
+    assert q_pi.tolist() == [4.0] and q_a is None  # Q' = -s at pi = 0 for P3 s=-4
+    assert loss.value_estimator.cached.all() and not loss.value_estimator.cached_action[2]
     loss.invalidate_cache()
     loss.neighbour_values(torch.tensor([2]))
     cached = loss.value_estimator.cached

@@ -36,7 +36,8 @@ def test_hcg_learns_point_mass_and_reports_diagnostics():
     assert isinstance(hook, HCGHook) and hook.index.num_points > 0
     assert hook.sampler.curriculum.is_fitted
     for key in ("hcg/entropy_p_he", "hcg/entropy_p_skewed", "hcg/gmm_spread", "hcg/valid_fraction",
-                "train/hcg/replaced_fraction", "train/hcg/mean_F", "train/hcg/bound_gap", "train/relabel_fraction"):
+                "train/hcg/replaced_fraction", "train/hcg/mean_F", "train/hcg/unfamiliar_bound_gap",
+                "train/relabel_fraction"):
         assert key in last, key
     assert last["train/hcg/neighbour_fraction"] > 0.5  # most next states have indexed neighbours
     # HCG's own parts acted (plain HER also learns this task): the curriculum was refitted every
@@ -117,12 +118,15 @@ def test_neighbour_values_follow_every_target_update():
     forward = trainer.loss.forward
 
     def checked_forward(td):
-        ok = est._values_ok
+        ok, ok_a = est.cached, est.cached_action
         if ok is not None and est._values_version == est.index.version and ok.any():
             ids = ok.nonzero().squeeze(-1)
             q_pi, q_a = est.target_values(est.index.index.payload[ids])
             checked.append(trainer.counters.grad_steps)
-            if not (torch.equal(q_pi, est._values_pi[ids]) and torch.equal(q_a, est._values_a[ids])):
+            # a value cached in a call of another row count may differ by the matmul's rounding (1e-8);
+            # one cached before a target update differs by far more (the test fails with invalidate_cache a no-op)
+            fresh_a = torch.allclose(q_a[ok_a[ids]], est._values_a[ids][ok_a[ids]], rtol=0, atol=1e-6)
+            if not (torch.allclose(q_pi, est._values_pi[ids], rtol=0, atol=1e-6) and fresh_a):
                 stale.append(trainer.counters.grad_steps)
         return forward(td)
 

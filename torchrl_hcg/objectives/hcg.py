@@ -78,7 +78,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
     :meth:`invalidate_cache` (call it after each target update; the trainer's
     :class:`~torchrl_hcg.trainers.HCGHook` and :class:`~torchrl_hcg.data.HCGUpdater` do) or an
     index rebuild. The HCG settings (``index``, ``lipschitz``, ``eps2``, ``bound_mode``,
-    ``familiarity``, ``min_neighbours``, ``use_bound``) are the estimator's; the loss reads
+    ``familiarity``, ``min_neighbours``, ``use_bound``, ``bound_values``) are the estimator's; the loss reads
     and writes them there. ``make_value_estimator(gamma=...)`` rebuilds it with the same
     settings; another estimator type makes the loss a plain DDPG loss.
 
@@ -100,6 +100,9 @@ class HCGDDPGLoss(GoalDDPGLoss):
         min_neighbours: the bound applies (and a point counts as valid for the curriculum)
             only with at least this many neighbours.
         use_bound: False gives the plain DDPG target (ablation) while still logging F.
+        bound_values: ``"unfamiliar"`` (default) computes the bound only for the next states it
+            can act on, ``"all"`` for every next state with neighbours (the same targets; see
+            :class:`~torchrl_hcg.objectives.value.HCGValueEstimator`).
         neighbour_dtype: ``torch.bfloat16`` runs the neighbours' forward passes under
             autocast on the networks' device (see ``benchmarks/hcg_overhead.py`` for its error
             against fp32); on a CPU it pays only with native bf16, which
@@ -139,13 +142,15 @@ class HCGDDPGLoss(GoalDDPGLoss):
         familiarity: str = "threshold",
         min_neighbours: int = 1,
         use_bound: bool = True,
+        bound_values: str = "unfamiliar",
         neighbour_dtype: torch.dtype = torch.float32,
         **kwargs,
     ) -> None:
         if neighbour_dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"neighbour_dtype must be torch.float32 or torch.bfloat16, got {neighbour_dtype}.")
         self._hcg_init = {"index": index, "lipschitz": lipschitz, "eps2": eps2, "bound_mode": bound_mode,
-                          "familiarity": familiarity, "min_neighbours": min_neighbours, "use_bound": use_bound}
+                          "familiarity": familiarity, "min_neighbours": min_neighbours, "use_bound": use_bound,
+                          "bound_values": bound_values}
         super().__init__(actor_network, value_network, **kwargs)
         self.neighbour_dtype = neighbour_dtype
 
@@ -202,9 +207,11 @@ class HCGDDPGLoss(GoalDDPGLoss):
         n = td.shape[0]
         return q[n:], q[:n]
 
-    def neighbour_values(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cached ``(Q'(s^i, g^i, π'(s^i, g^i)), Q'(s^i, g^i, a^i))`` of indexed points ``idx``."""
-        return self.hcg_estimator.neighbour_values(idx)
+    def neighbour_values(self, idx: torch.Tensor, with_action: bool = True
+                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Cached ``(Q'(s^i, g^i, π'(s^i, g^i)), Q'(s^i, g^i, a^i))`` of indexed points ``idx``
+        (``with_action=False``: the first alone, the second ``None``)."""
+        return self.hcg_estimator.neighbour_values(idx, with_action=with_action)
 
     # ------------------------------------------------------------------ Eq. 6
     @torch.no_grad()
@@ -224,7 +231,8 @@ class HCGDDPGLoss(GoalDDPGLoss):
 
 
 #: the HCG settings the loss keeps on its estimator
-HCG_SETTINGS = ("index", "lipschitz", "eps2", "bound_mode", "familiarity", "min_neighbours", "use_bound")
+HCG_SETTINGS = ("index", "lipschitz", "eps2", "bound_mode", "familiarity", "min_neighbours", "use_bound",
+                "bound_values")
 
 
 def _estimator_setting(name: str) -> property:

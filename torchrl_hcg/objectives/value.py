@@ -44,6 +44,16 @@ __all__ = ["ClippedTD0Estimator", "HCGValueEstimator", "TargetValues", "TargetQV
 #: (indexed) points with the target networks; the second is ``None`` when ``points`` hold no action
 TargetValues = Callable[[TensorDictBase], "tuple[torch.Tensor, torch.Tensor | None]"]
 
+#: where :class:`HCGValueEstimator` computes Eq. 6's bound (its ``bound_values``)
+BOUND_VALUES = ("unfamiliar", "all")
+
+
+def check_bound_values(value: str, name: str = "bound_values") -> str:
+    """``value`` if it is one of :data:`BOUND_VALUES`, else a ``ValueError`` naming it."""
+    if value not in BOUND_VALUES:
+        raise ValueError(f"{name} must be one of {list(BOUND_VALUES)}, got {value!r}.")
+    return value
+
 
 class ClippedTD0Estimator(TD0Estimator):
     """TD(0) target ``clip(r + γ·(1 - terminated)·V(s'), clip_min, clip_max)``.
@@ -173,6 +183,11 @@ class HCGValueEstimator(ClippedTD0Estimator):
         min_neighbours: the bound applies (and a point counts as valid) only with at least
             this many neighbours.
         use_bound: ``False`` keeps the next value (ablation) while still computing F.
+        bound_values: where Eq. 6's bound is computed: ``"unfamiliar"`` (default) only for the
+            next states it can act on, so ``Q'(s^i, g^i, a^i)`` is computed for their neighbours
+            alone (one critic row a neighbour instead of two; the targets are the same), or
+            ``"all"``, for every next state with neighbours (which also logs ``hcg/bound_gap``
+            over all of them, as every run up to tag ``paper-25`` did).
         value_network, clip_min, clip_max, **kwargs: as for :class:`ClippedTD0Estimator`.
 
     Examples:
@@ -203,6 +218,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         familiarity: str = "threshold",
         min_neighbours: int = 1,
         use_bound: bool = True,
+        bound_values: str = "unfamiliar",
         value_network: TensorDictModule | None = None,
         clip_min: float | None = None,
         clip_max: float | None = 0.0,
@@ -232,10 +248,12 @@ class HCGValueEstimator(ClippedTD0Estimator):
         self.min_neighbours = min_neighbours
         self.use_bound = bool(use_bound)
         self.last_terms: dict[str, torch.Tensor] = {}
+        self.bound_values = check_bound_values(bound_values)
         self._values_version = -1
         self._values_pi: torch.Tensor | None = None
         self._values_a: torch.Tensor | None = None
         self._values_ok: torch.Tensor | None = None
+        self._values_a_ok: torch.Tensor | None = None
 
     def hcg_settings(self) -> dict:
         """The HCG keyword arguments of this estimator (``index``, ``target_values``, ``lipschitz``,
@@ -244,7 +262,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         return {
             "index": self.index, "target_values": self.target_values, "lipschitz": self.lipschitz,
             "eps2": self.eps2, "bound_mode": self.bound_mode, "familiarity": self.familiarity,
-            "min_neighbours": self.min_neighbours, "use_bound": self.use_bound,
+            "min_neighbours": self.min_neighbours, "use_bound": self.use_bound, "bound_values": self.bound_values,
         }
 
     # ------------------------------------------------------------------ cache
@@ -254,27 +272,48 @@ class HCGValueEstimator(ClippedTD0Estimator):
 
     @property
     def cached(self) -> torch.Tensor | None:
-        """Which indexed points hold a cached value (``None`` before the first query)."""
+        """Which indexed points hold a cached ``Q'(s^i, g^i, π'(s^i, g^i))`` (``None`` before the
+        first query); :attr:`cached_action` says which also hold ``Q'(s^i, g^i, a^i)``."""
         return self._values_ok
 
-    @torch.no_grad()
-    def neighbour_values(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cached ``(Q'(s^i, g^i, π'(s^i, g^i)), Q'(s^i, g^i, a^i))`` of indexed points ``idx``."""
+    @property
+    def cached_action(self) -> torch.Tensor | None:
+        """Which indexed points hold a cached ``Q'(s^i, g^i, a^i)`` (``None`` before the first query)."""
+        return self._values_a_ok
+
+    def _reset_cache(self, device: torch.device) -> None:
         m = self.index.num_points
-        if (self._values_version != self.index.version or self._values_ok is None or self._values_ok.numel() != m
-                or self._values_ok.device != idx.device):
-            # the cache lives where the queries' results do (the learner's device)
-            self._values_pi = torch.zeros(m, device=idx.device)
-            self._values_a = torch.zeros(m, device=idx.device)
-            self._values_ok = torch.zeros(m, dtype=torch.bool, device=idx.device)
-            self._values_version = self.index.version
+        if (self._values_version == self.index.version and self._values_ok is not None
+                and self._values_ok.numel() == m and self._values_ok.device == device):
+            return
+        # the cache lives where the queries' results do (the learner's device)
+        self._values_pi = torch.zeros(m, device=device)
+        self._values_a = torch.zeros(m, device=device)
+        self._values_ok = torch.zeros(m, dtype=torch.bool, device=device)
+        self._values_a_ok = torch.zeros(m, dtype=torch.bool, device=device)
+        self._values_version = self.index.version
+
+    @torch.no_grad()
+    def neighbour_values(self, idx: torch.Tensor, with_action: bool = True
+                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Cached ``(Q'(s^i, g^i, π'(s^i, g^i)), Q'(s^i, g^i, a^i))`` of indexed points ``idx``;
+        ``with_action=False`` computes and returns only the first (the second is ``None``): one
+        critic row a point instead of two."""
+        self._reset_cache(idx.device)
+        payload = self.index.index.payload
+        if with_action:
+            need = idx[~self._values_a_ok[idx]].unique()
+            if need.numel():  # both values of these points, in one call
+                q_pi, q_a = self.target_values(payload[need])
+                self._values_pi[need], self._values_a[need] = q_pi, q_a
+                self._values_ok[need] = self._values_a_ok[need] = True
         need = idx[~self._values_ok[idx]].unique()
         if need.numel():
-            q_pi, q_a = self.target_values(self.index.index.payload[need])
+            # without the action the target values give Q'(s^i, g^i, π'(s^i, g^i)) alone
+            q_pi, _ = self.target_values(payload[need].exclude(getattr(self.index, "action_key", "action")))
             self._values_pi[need] = q_pi
-            self._values_a[need] = q_a
             self._values_ok[need] = True
-        return self._values_pi[idx], self._values_a[idx]
+        return self._values_pi[idx], (self._values_a[idx] if with_action else None)
 
     # ------------------------------------------------------------------ Eq. 6
     @torch.no_grad()
@@ -282,8 +321,9 @@ class HCGValueEstimator(ClippedTD0Estimator):
         """The per-transition terms of Eq. 6 for the next states ``next_tensordict`` ``[B]``
         whose value is ``q_policy`` ``[B]``: ``value`` (the bootstrap value used),
         ``q_policy``, ``replaced`` (``value`` comes from the bound), ``has_neighbours``, ``F``
-        (Eq. 4), ``bound`` (Eq. 6's second case), ``unfamiliar`` and the neighbours' ``mask``
-        ``[B, n]``."""
+        (Eq. 4), ``bound`` (Eq. 6's second case; ``-inf`` where it was not computed, see
+        ``bound_values``), ``has_bound`` (where it was), ``unfamiliar`` and the neighbours'
+        ``mask`` ``[B, n]``."""
         if self.index.is_empty:
             none = torch.zeros(q_policy.shape, dtype=torch.bool, device=q_policy.device)
             return {"value": q_policy, "q_policy": q_policy, "replaced": none, "has_neighbours": none,
@@ -291,20 +331,29 @@ class HCGValueEstimator(ClippedTD0Estimator):
                     "mask": none.unsqueeze(-1)}
         nb = self.index.query(next_tensordict, gather=False)
         mask, ids, dist = nb["mask"], nb["index"], nb["distance"]
+        every = self.bound_values == "all"
         q_nb_pi = torch.zeros(mask.shape, device=q_policy.device)
         q_nb_a = torch.zeros(mask.shape, device=q_policy.device)
         if mask.any():
-            q_nb_pi[mask], q_nb_a[mask] = self.neighbour_values(ids[mask])
+            q_pi, q_a = self.neighbour_values(ids[mask], with_action=every)
+            q_nb_pi[mask] = q_pi
+            if every:
+                q_nb_a[mask] = q_a
         has_nb = mask.any(-1)
         F = likelihood(q_policy, q_nb_pi, mask)
-        bound = lipschitz_bound(q_nb_a, dist, mask, self.lipschitz)
         flagged = self._unfamiliar(q_policy, q_nb_pi, dist, mask, F)
+        # the bound acts only where a next state is unfamiliar: by default Q'(s^i, g^i, a^i) is
+        # computed for those neighbours alone (the values are the same; -inf elsewhere)
+        bound_mask = mask if every else mask & flagged.unsqueeze(-1)
+        if not every and bound_mask.any():
+            q_nb_a[bound_mask] = self.neighbour_values(ids[bound_mask])[1]
+        bound = lipschitz_bound(q_nb_a, dist, bound_mask, self.lipschitz)
         value, replaced = hcg_next_value(q_policy, F, bound, has_nb, self.eps2, self.bound_mode,
                                          unfamiliar_mask=flagged)
         if not self.use_bound:
             value, replaced = q_policy, torch.zeros_like(replaced)
         return {"value": value, "q_policy": q_policy, "replaced": replaced, "has_neighbours": has_nb,
-                "F": F, "bound": bound, "mask": mask, "unfamiliar": flagged}
+                "F": F, "bound": bound, "mask": mask, "unfamiliar": flagged, "has_bound": bound_mask.any(-1)}
 
     def _unfamiliar(self, q_self: torch.Tensor, q_nb: torch.Tensor, dist: torch.Tensor, mask: torch.Tensor,
                     F: torch.Tensor) -> torch.Tensor:
@@ -328,7 +377,10 @@ class HCGValueEstimator(ClippedTD0Estimator):
         """Means of the Eq. 6 terms of the last call (or of ``terms``): ``hcg/replaced_fraction``
         (share of bound-replaced targets), ``hcg/neighbour_fraction``, and with a non-empty
         index ``hcg/mean_neighbours``, ``hcg/mean_F``, ``hcg/unfamiliar_fraction``,
-        ``hcg/bound_gap`` (bound minus next value, where there are neighbours)."""
+        ``hcg/unfamiliar_bound_gap`` (bound minus next value over the unfamiliar next states
+        with neighbours, those the bound acts on; NaN where there is none) and, with
+        ``bound_values="all"``, ``hcg/bound_gap`` (the same over every next state with
+        neighbours)."""
         terms = self.last_terms if terms is None else terms
         if not terms:
             return {}
@@ -336,6 +388,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
             zero = torch.zeros((), device=terms["value"].device)
             return {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
         q_policy, F, bound, has_nb, mask = (terms[k] for k in ("q_policy", "F", "bound", "has_neighbours", "mask"))
+        flagged = terms["unfamiliar"] & has_nb
         finite_F = F[has_nb & torch.isfinite(F)]
         nan = torch.full((), float("nan"), device=F.device)
         return {
@@ -344,7 +397,9 @@ class HCGValueEstimator(ClippedTD0Estimator):
             "hcg/mean_neighbours": mask.sum(-1).float().mean(),
             "hcg/mean_F": finite_F.mean() if finite_F.numel() else nan,
             "hcg/unfamiliar_fraction": terms["unfamiliar"].float().mean(),
-            "hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else nan,
+            "hcg/unfamiliar_bound_gap": (bound - q_policy)[flagged].mean() if flagged.any() else nan,
+            **({"hcg/bound_gap": (bound - q_policy)[has_nb].mean() if has_nb.any() else nan}
+               if self.bound_values == "all" else {}),
         }
 
     @torch.no_grad()
@@ -357,7 +412,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         mask = nb["mask"]
         q_nb = torch.zeros(mask.shape, device=q_self.device)
         if mask.any():
-            q_nb[mask], _ = self.neighbour_values(nb["index"][mask])
+            q_nb[mask], _ = self.neighbour_values(nb["index"][mask], with_action=False)
         F = likelihood(q_self, q_nb, mask)
         flagged = self._unfamiliar(q_self, q_nb, nb["distance"], mask, F)
         return (mask.sum(-1) >= self.min_neighbours) & ~flagged

@@ -642,6 +642,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         familiarity=h.familiarity,
         min_neighbours=h.min_neighbours,
         use_bound=h.lower_bound,
+        bound_values=h.bound_values,
         neighbour_dtype=dtype,
     )
     hook = HCGHook(

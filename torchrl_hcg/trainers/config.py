@@ -42,6 +42,7 @@ from torchrl_hcg.modules import GOAL_INPUTS
 from torchrl_hcg.objectives.bounds import BOUND_MODES, FAMILIARITY_RULES
 from torchrl_hcg.objectives.ddpg import PRECISIONS
 from torchrl_hcg.objectives.hcg import NEIGHBOUR_DTYPES
+from torchrl_hcg.objectives.value import BOUND_VALUES
 from torchrl_hcg.trainers.overlap import COLLECTIONS, COLLECTOR_BACKENDS
 from torchrl_hcg.utils.run_logger import BACKENDS, WANDB_MODES
 
@@ -282,6 +283,10 @@ class HCGConfig:
     familiarity: str = _f("threshold", choices=FAMILIARITY_RULES)
     # the bound applies (and p_ve counts a point) only with at least this many neighbours
     min_neighbours: int = _f(1, ge=1)
+    # where Eq. 6's bound is computed: unfamiliar: only for the next states it can act on (Q'(s_i, a_i) of their
+    # neighbours alone; the same targets, about half the neighbours' critic rows) | all: every next state with
+    # neighbours (it also logs train/hcg/bound_gap over all of them, as the runs up to tag paper-25 did)
+    bound_values: str = _f("unfamiliar", choices=BOUND_VALUES)
     alpha: float = _f(-0.5, ge=-1, le=0)  # skew exponent of p_he
     rebuild_every: int = _f(50, ge=1)  # episodes between index / k-means rebuilds
     curriculum_every: int = _f(10, ge=1)  # cycles between curriculum (GMM) updates
