@@ -1,7 +1,7 @@
-seed: 1
+seed: 0
 device: cpu
-threads: 1
-resume: null
+threads: 2
+resume: runs/FetchPush-v4/cher,cher.lambda_reset=epoch/seed0
 overwrite: false
 env:
   name: FetchPush-v4
@@ -100,5 +100,5 @@ logger:
   - wandb
   wandb_mode: offline
   project: torchrl-hcg
-  run_dir: runs/FetchPush-v4/cher,cher.lambda_reset=epoch/seed1
+  run_dir: runs/FetchPush-v4/cher,cher.lambda_reset=epoch/seed0
   progress: false
