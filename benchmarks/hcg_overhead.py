@@ -17,7 +17,13 @@ Prints, with the same buffer, networks and batch size, each ratio beside its goa
   (4) bf16 autocast for the neighbours' forward passes: time and the largest absolute
       difference of the Eq. 6 bound against fp32.
 The buffer holds synthetic random-walk episodes with FetchPush-v4's sizes (obs 25, goal 3,
-action 4, T 50): trajectory-like data, made in seconds instead of hours of simulation.
+action 4, T 50): trajectory-like data, made in seconds instead of hours of simulation. They
+give far fewer neighbours a query than a run's own buffer (0.17 against 2.2-3.2 at the
+paper's scale), so the neighbours' share of the step is undercounted; ``--buffer-from RUN``
+fills the buffers with a FetchPush-v4 run folder's stored episodes instead (its newest
+verified checkpoint, read as memmaps without pickle):
+
+    .venv/bin/python benchmarks/hcg_overhead.py --batch 256 5120 --buffer-from PAPER_ROOT/FetchPush-v4/her/seed0
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ from pathlib import Path
 import faiss
 import torch
 import yaml
+from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _synthetic import random_walk_episodes  # noqa: E402
@@ -41,6 +48,7 @@ from torchrl_hcg.functional import augmented_distance  # noqa: E402
 from torchrl_hcg.objectives.bounds import lipschitz_bound  # noqa: E402
 from torchrl_hcg.objectives.hcg import NEIGHBOUR_DTYPES  # noqa: E402
 from torchrl_hcg.trainers import build_trainer  # noqa: E402
+from torchrl_hcg.trainers.checkpoint import CheckpointDir, check_memmap_files  # noqa: E402
 from torchrl_hcg.utils.provenance import cpu_info, load_average  # noqa: E402
 
 
@@ -119,16 +127,33 @@ def _use_previous_hcg(trainer) -> None:
     ni._search_neighbours = search
 
 
-def _extend(trainer, n_episodes: int) -> None:
-    """Writes ``n_episodes`` synthetic FetchPush-sized episodes, 2,000 at a time."""
+def _extend(trainer, n_episodes: int, episodes: TensorDict | None = None) -> None:
+    """Writes ``n_episodes`` episodes, 2,000 at a time: synthetic FetchPush-sized ones, or the
+    first of ``episodes`` (a run's stored episodes, :func:`_run_episodes`)."""
     rb = trainer.replay_buffer
     for i in range(0, n_episodes, 2000):
-        rb.extend(random_walk_episodes(min(2000, n_episodes - i), 50, 25, 3, 4, seed=i))
+        n = min(2000, n_episodes - i)
+        rb.extend(random_walk_episodes(n, 50, 25, 3, 4, seed=i) if episodes is None else episodes[i:i + n])
 
 
-def _fill(trainer, n_episodes: int) -> None:
-    _extend(trainer, n_episodes)
+def _fill(trainer, n_episodes: int, episodes: TensorDict | None = None) -> None:
+    _extend(trainer, n_episodes, episodes)
     trainer.normalizer.update_from(trainer.replay_buffer.sample(20_000))
+
+
+def _run_episodes(run_dir: str) -> TensorDict:
+    """The episodes stored in a FetchPush-v4 run folder's newest verified checkpoint (``--buffer-from``):
+    memmaps read without pickle, the keys the synthetic episodes have."""
+    gen, _ = CheckpointDir(run_dir).find()  # refuses a generation whose files fail the manifest
+    rows_dir = gen / "replay_buffer" / "rows"
+    check_memmap_files(rows_dir)
+    rows = TensorDict.load_memmap(rows_dir, allow_pickle=False, robust_key=True)
+    keys = random_walk_episodes(1, 50, 25, 3, 4, seed=0).keys(True, True)
+    rows = rows.select(*keys)
+    if tuple(rows.shape[1:]) != (50,) or rows["observation"].shape[-1] != 25:
+        raise SystemExit(f"--buffer-from {run_dir}: episodes of shape {tuple(rows.shape)} and observation size "
+                         f"{rows['observation'].shape[-1]}; expected FetchPush-v4's [N, 50] with 25")
+    return rows
 
 
 def _field(item: str) -> tuple[str, object]:
@@ -177,6 +202,9 @@ def _step_args(ap) -> None:
     ap.add_argument("--compare-previous", action="store_true",
                     help="(1) also times a third trainer computing HCG as before 17 Dec 2026 (SIR weights and "
                          "neighbour search), interleaved with the other two")
+    ap.add_argument("--buffer-from", default=None, metavar="RUN",
+                    help="fill the buffers with the episodes a FetchPush-v4 run folder's checkpoint holds (e.g. a "
+                         "scale=paper run: real neighbour densities) instead of synthetic random walks")
     ap.add_argument("--compare-hcg", nargs="+", default=None, metavar="FIELD=VALUE",
                     help="(1) also times an HCG trainer with these hcg.* settings (e.g. bound_values=all), "
                          "interleaved with the others, and prints its ratio to the default HCG step")
@@ -187,10 +215,17 @@ def _step_args(ap) -> None:
 def main() -> None:
     args, size, repeats = parse_bench_args(__doc__, _step_args)
     n_eps = size // 50
+    episodes, source = None, "synthetic FetchPush-sized"
+    if args.buffer_from is not None:
+        episodes = _run_episodes(args.buffer_from)
+        n_eps = min(n_eps, episodes.shape[0])
+        size = n_eps * 50
+        run = "/".join(Path(args.buffer_from).resolve().parts[-3:])  # task/method/seed, no machine path
+        source = f"stored FetchPush-v4 (the first of the {episodes.shape[0]} in {run}'s checkpoint)"
     print(f"machine: {_cpu()} ({_isa()}), {torch.get_num_threads()} torch thread(s), faiss threads {args.threads}, "
           f"load average {_load()}")
     print(f"torch {torch.__version__}, faiss {faiss.__version__}, python {platform.python_version()}")
-    print(f"buffer: {size} transitions ({n_eps} synthetic FetchPush-sized episodes), batch {args.batch}, "
+    print(f"buffer: {size} transitions ({n_eps} {source} episodes), batch {args.batch}, "
           f"optim.precision={args.precision}")
 
     optim = {"precision": args.precision}
@@ -199,12 +234,12 @@ def main() -> None:
         extra["ivf_nprobe"] = args.ivf_nprobe
     her = _trainer("her", size, 0, {}, batch=args.batch[0], optim=optim)
     hcg = _trainer("hcg", size, 0, extra, batch=args.batch[0], optim=optim)
-    _fill(her, n_eps)
-    _fill(hcg, n_eps)
+    _fill(her, n_eps, episodes)
+    _fill(hcg, n_eps, episodes)
     prev = None
     if args.compare_previous:
         prev = _trainer("hcg", size, 0, extra, batch=args.batch[0], optim=optim)
-        _fill(prev, n_eps)
+        _fill(prev, n_eps, episodes)
         _use_previous_hcg(prev)
         prev.hooks[0].index.rebuild(prev.replay_buffer)
         prev.loss.invalidate_cache()
@@ -214,7 +249,7 @@ def main() -> None:
         settings = dict(_field(item) for item in args.compare_hcg)
         other_name = " ".join(f"hcg.{k}={v}" for k, v in settings.items())
         other = _trainer("hcg", size, 0, {**extra, **settings}, batch=args.batch[0], optim=optim)
-        _fill(other, n_eps)
+        _fill(other, n_eps, episodes)
         other.hooks[0].index.rebuild(other.replay_buffer)
         other.loss.invalidate_cache()
         other.hooks[0].update_curriculum()

@@ -115,8 +115,11 @@ class NeighbourIndex:
             clamped so that every list has at least 39 training points (about 316 lists
             at M = 100k; the rebuild, k-means included, took about 1 s in the benchmark).
         ivf_nprobe: number of IVF lists visited per query. Default ``2``, the cheapest
-            setting that kept recall@8 above 0.9 in ``benchmarks/hcg_overhead.py`` (recall
-            0.985 there at M = 100k; ``1``: 0.93, with FAISS's share of the query halved).
+            setting that kept recall@8 above 0.9 on the synthetic episodes of
+            ``benchmarks/hcg_overhead.py`` (recall 0.985 there at M = 100k; ``1``: 0.93, with
+            FAISS's share of the query halved). On a paper-scale FetchPush run's own buffer,
+            where queries have far more neighbours, ``2`` gave 0.85 and ``4`` 0.97
+            (``benchmarks/neighbour_recall.py --buffer-from RUN``, benchmarks/README.md).
         search: ``"knn"`` (default) or ``"range"``, see the module docstring. ``"knn"``
             returns the neighbours of the ``candidate_factor * n`` rule, whatever path the
             search takes; ``"range"`` may find more (recall against :meth:`exact_query` at

@@ -1,0 +1,86 @@
+"""Recall and latency of HCG's neighbour search against the exact Eq. 3 search, per IVF probe count.
+
+    .venv/bin/python benchmarks/neighbour_recall.py                                  # synthetic, 1e6 transitions
+    .venv/bin/python benchmarks/neighbour_recall.py --buffer-from PAPER_ROOT/FetchPush-v4/her/seed0
+    .venv/bin/python benchmarks/neighbour_recall.py --quick --nprobe 1 2 4 8
+
+Builds the HCG index as a training run does (``max_index_points`` points of the buffer,
+K-means and IVF) and, for each ``hcg.ivf_nprobe`` value, queries the same batches of 256
+next states as the HCG step does (``gather=False``) and prints recall@n against
+``NeighbourIndex.exact_query`` (goal >= 0.9) with the median query time (goal <= 5 ms),
+beside the exact neighbours a query has. The recipe's default is ``ivf_nprobe=2``, chosen on
+the synthetic episodes, which give far fewer neighbours a query than a run's own buffer:
+``--buffer-from RUN`` reads a FetchPush-v4 run folder's stored episodes (its newest
+verified checkpoint, memmaps read without pickle). Recall does not depend on the load; the
+times do, so the load average is printed with them.
+"""
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hcg_overhead import _cpu, _fill, _isa, _load, _recall, _run_episodes, _trainer, parse_bench_args  # noqa: E402
+
+
+def _args(ap) -> None:
+    ap.add_argument("--buffer-from", default=None, metavar="RUN",
+                    help="the episodes of a FetchPush-v4 run folder's checkpoint instead of synthetic ones")
+    ap.add_argument("--nprobe", type=int, nargs="+", default=[1, 2, 4, 8], help="ivf_nprobe values to measure")
+    ap.add_argument("--batches", type=int, default=25, help="query batches of 256 next states")
+
+
+def main() -> None:
+    args, size, _ = parse_bench_args(__doc__, _args)
+    n_eps = size // 50
+    episodes, source = None, "synthetic FetchPush-sized"
+    if args.buffer_from is not None:
+        episodes = _run_episodes(args.buffer_from)
+        n_eps = min(n_eps, episodes.shape[0])
+        size = n_eps * 50
+        run = "/".join(Path(args.buffer_from).resolve().parts[-3:])  # task/method/seed, no machine path
+        source = f"stored FetchPush-v4 ({run})"
+    print(f"machine: {_cpu()} ({_isa()}), {torch.get_num_threads()} torch thread(s), load average {_load()}")
+    print(f"buffer: {size} transitions ({n_eps} {source} episodes)")
+    hcg = _trainer("hcg", size, 0, {})
+    _fill(hcg, n_eps, episodes)
+    idx = hcg.hooks[0].index
+    idx.rebuild(hcg.replay_buffer)
+    ni = idx.index
+    print(f"index: {idx.num_points} points, {ni.index_type}, n = {ni.num_neighbours}, eps1 = {ni.radius}")
+    queries = [hcg.replay_buffer.sample(256)["next"] for _ in range(args.batches)]
+    exact_total = None
+    rows = []
+    for nprobe in args.nprobe if ni.index_type == "ivf" else [None]:
+        if nprobe is not None:
+            ni._search_index.nprobe = nprobe
+        hits = total = 0
+        times = []
+        for nxt in queries:
+            t0 = time.perf_counter()
+            got = idx.query(nxt, gather=False)
+            times.append(time.perf_counter() - t0)
+            h, t = _recall(idx, nxt, got)
+            hits, total = hits + h, total + t
+        exact_total = total
+        recall = hits / total if total else float("nan")
+        ms = statistics.median(times) * 1e3
+        rows.append({"ivf_nprobe": nprobe, "recall": recall, "query_ms": ms, "query_ms_min": min(times) * 1e3,
+                     "load": _load()})
+        print(f"ivf_nprobe={nprobe}: recall@n {recall:.3f} (goal >= 0.9 {'PASS' if recall >= 0.9 else 'FAIL'}), "
+              f"query {ms:.2f} ms median (min {min(times) * 1e3:.2f}; goal <= 5), load {_load()}")
+    per_query = exact_total / (256 * len(queries)) if exact_total is not None else float("nan")
+    print(f"exact Eq. 3 neighbours a query: {per_query:.2f} (over {len(queries)} x 256 queries)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"machine": _cpu(), "buffer": source, "transitions": size,
+                                               "index_points": idx.num_points, "exact_per_query": per_query,
+                                               "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
