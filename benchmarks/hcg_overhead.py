@@ -141,6 +141,18 @@ def _fill(trainer, n_episodes: int, episodes: TensorDict | None = None) -> None:
     trainer.normalizer.update_from(trainer.replay_buffer.sample(20_000))
 
 
+def buffer_episodes(run_dir: str | None, n_episodes: int) -> tuple[TensorDict | None, int, str]:
+    """``(episodes, how many to write, what they are)`` for ``--buffer-from``: ``None`` and
+    synthetic episodes without a run folder, else the run's stored episodes (at most
+    ``n_episodes`` of them are written)."""
+    if run_dir is None:
+        return None, n_episodes, "synthetic FetchPush-sized"
+    episodes = _run_episodes(run_dir)
+    run = "/".join(Path(run_dir).resolve().parts[-3:])  # task/method/seed, no machine path
+    return (episodes, min(n_episodes, episodes.shape[0]),
+            f"stored FetchPush-v4 (the first of the {episodes.shape[0]} in {run}'s checkpoint)")
+
+
 def _run_episodes(run_dir: str) -> TensorDict:
     """The episodes stored in a FetchPush-v4 run folder's newest verified checkpoint (``--buffer-from``):
     memmaps read without pickle, the keys the synthetic episodes have."""
@@ -214,14 +226,8 @@ def _step_args(ap) -> None:
 
 def main() -> None:
     args, size, repeats = parse_bench_args(__doc__, _step_args)
-    n_eps = size // 50
-    episodes, source = None, "synthetic FetchPush-sized"
-    if args.buffer_from is not None:
-        episodes = _run_episodes(args.buffer_from)
-        n_eps = min(n_eps, episodes.shape[0])
-        size = n_eps * 50
-        run = "/".join(Path(args.buffer_from).resolve().parts[-3:])  # task/method/seed, no machine path
-        source = f"stored FetchPush-v4 (the first of the {episodes.shape[0]} in {run}'s checkpoint)"
+    episodes, n_eps, source = buffer_episodes(args.buffer_from, size // 50)
+    size = n_eps * 50
     print(f"machine: {_cpu()} ({_isa()}), {torch.get_num_threads()} torch thread(s), faiss threads {args.threads}, "
           f"load average {_load()}")
     print(f"torch {torch.__version__}, faiss {faiss.__version__}, python {platform.python_version()}")

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hcg_overhead import _cpu, _fill, _isa, _load, _recall, _run_episodes, _trainer, parse_bench_args  # noqa: E402
+from hcg_overhead import _cpu, _fill, _isa, _load, _recall, _trainer, buffer_episodes, parse_bench_args  # noqa: E402
 
 
 def _args(ap) -> None:
@@ -37,14 +37,8 @@ def _args(ap) -> None:
 
 def main() -> None:
     args, size, _ = parse_bench_args(__doc__, _args)
-    n_eps = size // 50
-    episodes, source = None, "synthetic FetchPush-sized"
-    if args.buffer_from is not None:
-        episodes = _run_episodes(args.buffer_from)
-        n_eps = min(n_eps, episodes.shape[0])
-        size = n_eps * 50
-        run = "/".join(Path(args.buffer_from).resolve().parts[-3:])  # task/method/seed, no machine path
-        source = f"stored FetchPush-v4 ({run})"
+    episodes, n_eps, source = buffer_episodes(args.buffer_from, size // 50)
+    size = n_eps * 50
     print(f"machine: {_cpu()} ({_isa()}), {torch.get_num_threads()} torch thread(s), load average {_load()}")
     print(f"buffer: {size} transitions ({n_eps} {source} episodes)")
     hcg = _trainer("hcg", size, 0, {})
