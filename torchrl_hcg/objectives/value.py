@@ -257,7 +257,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
 
     def hcg_settings(self) -> dict:
         """The HCG keyword arguments of this estimator (``index``, ``target_values``, ``lipschitz``,
-        ``eps2``, ``bound_mode``, ``familiarity``, ``min_neighbours``, ``use_bound``), to rebuild it
+        ``eps2``, ``bound_mode``, ``familiarity``, ``min_neighbours``, ``use_bound``, ``bound_values``), to rebuild it
         with another ``gamma`` or clipping."""
         return {
             "index": self.index, "target_values": self.target_values, "lipschitz": self.lipschitz,
