@@ -141,6 +141,13 @@ def _fill(trainer, n_episodes: int, episodes: TensorDict | None = None) -> None:
     trainer.normalizer.update_from(trainer.replay_buffer.sample(20_000))
 
 
+def _index_and_curriculum(trainer) -> None:
+    """Builds an HCG trainer's index from its buffer and fits its curriculum, as the run's hook would."""
+    trainer.hooks[0].index.rebuild(trainer.replay_buffer)
+    trainer.loss.invalidate_cache()
+    trainer.hooks[0].update_curriculum()
+
+
 def buffer_episodes(run_dir: str | None, n_episodes: int) -> tuple[TensorDict | None, int, str]:
     """``(episodes, how many to write, what they are)`` for ``--buffer-from``: ``None`` and
     synthetic episodes without a run folder, else the run's stored episodes (at most
@@ -247,18 +254,14 @@ def main() -> None:
         prev = _trainer("hcg", size, 0, extra, batch=args.batch[0], optim=optim)
         _fill(prev, n_eps, episodes)
         _use_previous_hcg(prev)
-        prev.hooks[0].index.rebuild(prev.replay_buffer)
-        prev.loss.invalidate_cache()
-        prev.hooks[0].update_curriculum()
+        _index_and_curriculum(prev)
     other, other_name = None, None
     if args.compare_hcg:
         settings = dict(_field(item) for item in args.compare_hcg)
         other_name = " ".join(f"hcg.{k}={v}" for k, v in settings.items())
         other = _trainer("hcg", size, 0, {**extra, **settings}, batch=args.batch[0], optim=optim)
         _fill(other, n_eps, episodes)
-        other.hooks[0].index.rebuild(other.replay_buffer)
-        other.loss.invalidate_cache()
-        other.hooks[0].update_curriculum()
+        _index_and_curriculum(other)
     hook = hcg.hooks[0]
     idx = hook.index
     idx.index.search = args.search

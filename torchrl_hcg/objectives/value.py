@@ -322,8 +322,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         whose value is ``q_policy`` ``[B]``: ``value`` (the bootstrap value used),
         ``q_policy``, ``replaced`` (``value`` comes from the bound), ``has_neighbours``, ``F``
         (Eq. 4), ``bound`` (Eq. 6's second case; ``-inf`` where it was not computed, see
-        ``bound_values``), ``has_bound`` (where it was), ``unfamiliar`` and the neighbours'
-        ``mask`` ``[B, n]``."""
+        ``bound_values``), ``unfamiliar`` and the neighbours' ``mask`` ``[B, n]``."""
         if self.index.is_empty:
             none = torch.zeros(q_policy.shape, dtype=torch.bool, device=q_policy.device)
             return {"value": q_policy, "q_policy": q_policy, "replaced": none, "has_neighbours": none,
@@ -353,7 +352,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         if not self.use_bound:
             value, replaced = q_policy, torch.zeros_like(replaced)
         return {"value": value, "q_policy": q_policy, "replaced": replaced, "has_neighbours": has_nb,
-                "F": F, "bound": bound, "mask": mask, "unfamiliar": flagged, "has_bound": bound_mask.any(-1)}
+                "F": F, "bound": bound, "mask": mask, "unfamiliar": flagged}
 
     def _unfamiliar(self, q_self: torch.Tensor, q_nb: torch.Tensor, dist: torch.Tensor, mask: torch.Tensor,
                     F: torch.Tensor) -> torch.Tensor:
