@@ -132,8 +132,10 @@ def test_recipe_reproduces_a_committed_run(tmp_path, kind):
     reference = REFERENCES[key] / "FetchReach-v4" / kind / "seed0" / "metrics.jsonl"
     done = json.loads((committed / "DONE.json").read_text())
     args = [a for a in done["command"][2:] if not a.startswith(("logger.run_dir=", "trainer.epochs="))]
-    # the defaults when it was made: eps2 (now tied to Eq. 5) and the SIR densities (now float64)
-    args += ["hcg.eps2=1.0", "hcg.density_impl=cholesky32"] if kind == "hcg" else []
+    # the defaults when it was made: eps2 (now tied to Eq. 5), the SIR densities (now float64)
+    # and the neighbours' Q'(s^i, a^i) computed for every next state (now for unfamiliar ones:
+    # the targets are the same, but F is computed in another batch, and its float noise shows)
+    args += ["hcg.eps2=1.0", "hcg.density_impl=cholesky32", "hcg.bound_values=all"] if kind == "hcg" else []
     run_dir = tmp_path / "run"
     # about 90-135 s alone on 2 cores; the limit only catches a hang
     out = _run([*args, "trainer.epochs=3", f"logger.run_dir={run_dir}"], cwd=tmp_path, timeout=1800)

@@ -1,7 +1,7 @@
 """tests for torchrl_hcg.trainers.ddpg (the loop) and its checkpoints"""
 import pytest
 import torch
-from helpers import coded_episodes
+from helpers import coded_episodes, same_history
 
 from torchrl_hcg.trainers import build_trainer, split_episodes
 
@@ -155,7 +155,7 @@ def test_a_resumed_run_equals_the_uninterrupted_run(tmp_path, kind, workers):
             return {k: v for k, v in t.counters.history[-1].items() if not k.startswith("time/") and k != "wall_time"
                     and k != "hcg/index_build_s"}
 
-        assert logged(resumed) == logged(straight)
+        assert same_history([logged(resumed)], [logged(straight)])  # NaN equal to NaN
         a, b = straight.replay_buffer.storage, resumed.replay_buffer.storage
         n = len(straight.replay_buffer)
         assert n == len(resumed.replay_buffer) == 2 * 3 * 2 * EASY["max_episode_steps"]  # 2 epochs x 3 cycles x 2 eps
