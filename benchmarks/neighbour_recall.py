@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/neighbour_recall.py                                  # synthetic, 1e6 transitions
     .venv/bin/python benchmarks/neighbour_recall.py --buffer-from PAPER_ROOT/FetchPush-v4/her/seed0
     .venv/bin/python benchmarks/neighbour_recall.py --quick --nprobe 1 2 4 8
+    .venv/bin/python benchmarks/neighbour_recall.py --buffer-from RUN --nlist auto 1264 --nprobe 2 4 8 16
 
 Builds the HCG index as a training run does (``max_index_points`` points of the buffer,
 K-means and IVF) and, for each ``hcg.ivf_nprobe`` value, queries the same batches of 256
@@ -11,21 +12,32 @@ next states as the HCG step does (``gather=False``) and prints recall@n against
 beside the exact neighbours a query has. The recipe's default is ``ivf_nprobe=2``, chosen on
 the synthetic episodes, which give far fewer neighbours a query than a run's own buffer:
 ``--buffer-from RUN`` reads a FetchPush-v4 run folder's stored episodes (its newest
-verified checkpoint, memmaps read without pickle). Recall does not depend on the load; the
-times do, so the load average is printed with them.
+verified checkpoint, memmaps read without pickle). ``--nlist`` rebuilds the IVF index over
+the same indexed points with each number of lists (``auto``: the recipe's ``round(sqrt(M))``)
+and prints the rebuild time. Recall does not depend on the load; the times do, so the load
+average is printed with them, and so is the work, which does not: the stored points a query
+scans (FAISS's ``indexIVF_stats.ndis``) and the coarse centroids it is compared with (nlist).
 """
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
 import sys
 import time
 from pathlib import Path
 
+import faiss
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hcg_overhead import _cpu, _fill, _isa, _load, _recall, _trainer, buffer_episodes, parse_bench_args  # noqa: E402
+
+
+def _nlist(text: str) -> str:
+    if text != "auto" and not (text.isdigit() and int(text) >= 1):
+        raise argparse.ArgumentTypeError(f"--nlist takes 'auto' or an int >= 1, got {text!r}")
+    return text
 
 
 def _args(ap) -> None:
@@ -33,6 +45,8 @@ def _args(ap) -> None:
                     help="the episodes of a FetchPush-v4 run folder's checkpoint instead of synthetic ones")
     ap.add_argument("--nprobe", type=int, nargs="+", default=[1, 2, 4, 8], help="ivf_nprobe values to measure")
     ap.add_argument("--batches", type=int, default=25, help="query batches of 256 next states")
+    ap.add_argument("--nlist", nargs="+", type=_nlist, default=["auto"], metavar="N",
+                    help="hcg.ivf_nlist values ('auto': round(sqrt(points)), the default), each rebuilt over the same points")
 
 
 def main() -> None:
@@ -50,24 +64,40 @@ def main() -> None:
     queries = [hcg.replay_buffer.sample(256)["next"] for _ in range(args.batches)]
     exact_total = None
     rows = []
-    for nprobe in args.nprobe if ni.index_type == "ivf" else [None]:
-        if nprobe is not None:
-            ni._search_index.nprobe = nprobe
-        hits = total = 0
-        times = []
-        for nxt in queries:
+    for nlist in args.nlist if ni.index_type == "ivf" else ["auto"]:
+        if ni.index_type == "ivf":
+            ni.ivf_nlist = None if nlist == "auto" else int(nlist)
             t0 = time.perf_counter()
-            got = idx.query(nxt, gather=False)
-            times.append(time.perf_counter() - t0)
-            h, t = _recall(idx, nxt, got)
-            hits, total = hits + h, total + t
-        exact_total = total
-        recall = hits / total if total else float("nan")
-        ms = statistics.median(times) * 1e3
-        rows.append({"ivf_nprobe": nprobe, "recall": recall, "query_ms": ms, "query_ms_min": min(times) * 1e3,
-                     "load": _load()})
-        print(f"ivf_nprobe={nprobe}: recall@n {recall:.3f} (goal >= 0.9 {'PASS' if recall >= 0.9 else 'FAIL'}), "
-              f"query {ms:.2f} ms median (min {min(times) * 1e3:.2f}; goal <= 5), load {_load()}")
+            ni.build(ni.states, ni.rel_goals, ni.payload)  # the same points, clusters and seed
+            build_s = time.perf_counter() - t0
+            lists = ni._search_index.nlist
+            print(f"ivf_nlist={nlist}: {lists} lists of {ni.num_points / lists:.0f} points on average, "
+                  f"index built in {build_s:.2f} s (K-means and IVF training), load {_load()}")
+        for nprobe in args.nprobe if ni.index_type == "ivf" else [None]:
+            if nprobe is not None:
+                ni._search_index.nprobe = nprobe
+            hits = total = 0
+            times = []
+            faiss.cvar.indexIVF_stats.reset()
+            for nxt in queries:
+                t0 = time.perf_counter()
+                got = idx.query(nxt, gather=False)
+                times.append(time.perf_counter() - t0)
+                h, t = _recall(idx, nxt, got)
+                hits, total = hits + h, total + t
+            stats = faiss.cvar.indexIVF_stats
+            scanned = stats.ndis / stats.nq if stats.nq else float("nan")
+            exact_total = total
+            recall = hits / total if total else float("nan")
+            ms = statistics.median(times) * 1e3
+            row = {"ivf_nprobe": nprobe, "recall": recall, "query_ms": ms, "query_ms_min": min(times) * 1e3,
+                   "load": _load()}
+            if nprobe is not None:
+                row.update(ivf_nlist=lists, build_s=build_s, scanned_per_query=scanned)
+            rows.append(row)
+            work = f", {scanned:.0f} points scanned + {lists} centroids a query" if nprobe is not None else ""
+            print(f"  ivf_nprobe={nprobe}: recall@n {recall:.3f} (goal >= 0.9 {'PASS' if recall >= 0.9 else 'FAIL'}), "
+                  f"query {ms:.2f} ms median (min {min(times) * 1e3:.2f}; goal <= 5){work}, load {_load()}")
     per_query = exact_total / (256 * len(queries)) if exact_total is not None else float("nan")
     print(f"exact Eq. 3 neighbours a query: {per_query:.2f} (over {len(queries)} x 256 queries)")
     if args.json:

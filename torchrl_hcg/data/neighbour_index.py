@@ -19,10 +19,10 @@ How the candidates are found (``search``): ``"knn"`` (default) is the rule above
 ``eps1`` in the embedding, so a candidate farther than that there is dropped before the
 rerank, and on an IVF index the search first asks FAISS for the points within (slightly
 more than) ``eps1`` of the query in the probed lists (a range search, cheaper than a
-top-``k`` heap): a query with at most ``candidate_factor * n`` of them has all its possible
-neighbours among them, and they are exactly its top-``k`` candidates that can pass the
-rerank; a query with more is searched again for its top ``candidate_factor * n`` in the
-same lists. The neighbours are the same either way. ``"range"`` drops the cap: every point
+top-``k`` heap), and keeps each query's ``candidate_factor * n`` closest of them: a
+query with at most that many has all its possible neighbours among them, and they are
+exactly its top-``k`` candidates that can pass the rerank; a query with more has its
+top-``k`` candidates among them, all within ``eps1``. The neighbours are the same either way. ``"range"`` drops the cap: every point
 of the probed lists within ``eps1`` is reranked (a flat index then returns exactly
 :meth:`NeighbourIndex.exact_query`'s neighbours).
 
@@ -74,8 +74,9 @@ SEARCH_MODES = ("knn", "range")
 # (which may be computed as |x|^2 + |y|^2 - 2 x.y), so no Eq. 3 neighbour is ever cut by it
 _SLACK_REL = 2e-3
 _SLACK_NORM = 1e-5
-# with search="knn" on IVF, the range search runs first while at most this share of the last
-# queries had more than candidate_factor * n points within eps1 (they are searched twice)
+# with search="knn" on IVF, the range search runs while at most this share of the last queries
+# had more than candidate_factor * n points within eps1 (above it the range result grows with the
+# density, and a top-k heap search is cheaper)
 _SATURATED_SWITCH = 0.5
 
 
@@ -532,31 +533,24 @@ class NeighbourIndex:
             rows, cols = np.nonzero((cand >= 0) & (d2 < thresh))
             dist = self._rerank(q_states, q_goals, cand.shape, rows, cols, cand[rows, cols], exclude)
             return self._select(torch.from_numpy(cand), dist)
-        # IVF: the points within the threshold in the probed lists, then the top n_cand of the
-        # rows with more of them, in the same lists (what index.search does: quantizer + scan)
+        # IVF: the points within the threshold in the probed lists, each query's top n_cand of them
+        # (a query with more has them all in the range result: no second scan of its lists)
         coarse_d, coarse_i = index.quantizer.search(emb, index.nprobe)
         lims, d2, ids = index.range_search_preassigned(emb, thresh, coarse_i, coarse_d)
         lims = lims.astype(np.int64)
         counts = np.diff(lims)
-        saturated = counts > n_cand
-        self._saturated_share = float(saturated.mean())
+        self._saturated_share = float((counts > n_cand).mean())
         qid = np.repeat(np.arange(b), counts)
         # each query's points in the order of index.search's result (ascending distance, ties by
         # id): the candidate matrix is then the top-k one without its candidates beyond eps1,
         # and the selection breaks ties between equal distances (duplicate points) alike
         order = np.lexsort((ids, d2, qid))
-        d2, ids = d2[order], ids[order]
-        ok = ~saturated[qid]
-        rows, cols, ids = qid[ok], (np.arange(ids.shape[0]) - lims[qid])[ok], ids[ok]
+        ids = ids[order]
+        rank = np.arange(ids.shape[0]) - lims[qid]
+        top = rank < n_cand
+        rows, cols, ids = qid[top], rank[top], ids[top]
         cand = np.full((b, n_cand), -1, dtype=np.int64)
         cand[rows, cols] = ids
-        sat = np.flatnonzero(saturated)
-        if sat.size:
-            d2_sat, cand_sat = index.search_preassigned(emb[sat], n_cand, coarse_i[sat], coarse_d[sat])
-            cand[sat] = cand_sat
-            r, c = np.nonzero((cand_sat >= 0) & (d2_sat < thresh))
-            rows, cols = np.concatenate([rows, sat[r]]), np.concatenate([cols, c])
-            ids = np.concatenate([ids, cand_sat[r, c]])
         dist = self._rerank(q_states, q_goals, cand.shape, rows, cols, ids, exclude)
         return self._select(torch.from_numpy(cand), dist)
 
