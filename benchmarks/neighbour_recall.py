@@ -46,7 +46,8 @@ def _args(ap) -> None:
     ap.add_argument("--nprobe", type=int, nargs="+", default=[1, 2, 4, 8], help="ivf_nprobe values to measure")
     ap.add_argument("--batches", type=int, default=25, help="query batches of 256 next states")
     ap.add_argument("--nlist", nargs="+", type=_nlist, default=["auto"], metavar="N",
-                    help="hcg.ivf_nlist values ('auto': round(sqrt(points)), the default), each rebuilt over the same points")
+                    help="hcg.ivf_nlist values ('auto': round(sqrt(points)), the default), "
+                         "each rebuilt over the same points")
 
 
 def main() -> None:

@@ -22,9 +22,10 @@ more than) ``eps1`` of the query in the probed lists (a range search, cheaper th
 top-``k`` heap), and keeps each query's ``candidate_factor * n`` closest of them: a
 query with at most that many has all its possible neighbours among them, and they are
 exactly its top-``k`` candidates that can pass the rerank; a query with more has its
-top-``k`` candidates among them, all within ``eps1``. The neighbours are the same either way. ``"range"`` drops the cap: every point
-of the probed lists within ``eps1`` is reranked (a flat index then returns exactly
-:meth:`NeighbourIndex.exact_query`'s neighbours).
+top-``k`` candidates among them, all within ``eps1``. The neighbours are the same either
+way. ``"range"`` drops the cap: every point of the probed lists within ``eps1`` is
+reranked (a flat index then returns exactly :meth:`NeighbourIndex.exact_query`'s
+neighbours).
 
 The caller passes already-normalised states and relative goals (for instance the
 running mean/std normaliser outputs of DDPG+HER).
