@@ -78,11 +78,16 @@ def _load() -> str:
     return " ".join(f"{x:.2f}" for x in load) if load else "-"
 
 
-def _recall(idx, nxt, approx) -> tuple[int, int]:
-    """``(hits, total)``: how many of the exact Eq. 3 search's neighbours of the queries a query
-    result ``approx`` found, and how many there are."""
+def _exact(idx, nxt):
+    """The exact Eq. 3 search's neighbours of the next states ``nxt`` in the HCG index ``idx``."""
     s, g = idx.features(nxt["observation"], nxt["desired_goal"], nxt["achieved_goal"])
-    exact = idx.index.exact_query(s, g)
+    return idx.index.exact_query(s, g)
+
+
+def _recall(idx, nxt, approx, exact=None) -> tuple[int, int]:
+    """``(hits, total)``: how many of the exact Eq. 3 search's neighbours of the queries a query
+    result ``approx`` found, and how many there are (``exact``: that search's result, if done)."""
+    exact = _exact(idx, nxt) if exact is None else exact
     hits = sum(
         len(set(approx["index"][i][approx["mask"][i]].tolist()) & set(exact["index"][i][exact["mask"][i]].tolist()))
         for i in range(exact.shape[0])

@@ -31,7 +31,7 @@ import faiss
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hcg_overhead import _cpu, _fill, _isa, _load, _recall, _trainer, buffer_episodes, parse_bench_args  # noqa: E402
+from hcg_overhead import _cpu, _exact, _fill, _isa, _load, _recall, _trainer, buffer_episodes, parse_bench_args  # noqa: E402
 
 
 def _nlist(text: str) -> str:
@@ -63,6 +63,7 @@ def main() -> None:
     ni = idx.index
     print(f"index: {idx.num_points} points, {ni.index_type}, n = {ni.num_neighbours}, eps1 = {ni.radius}")
     queries = [hcg.replay_buffer.sample(256)["next"] for _ in range(args.batches)]
+    exact = [_exact(idx, nxt) for nxt in queries]  # the indexed points stay the same throughout
     exact_total = None
     rows = []
     for nlist in args.nlist if ni.index_type == "ivf" else ["auto"]:
@@ -80,11 +81,11 @@ def main() -> None:
             hits = total = 0
             times = []
             faiss.cvar.indexIVF_stats.reset()
-            for nxt in queries:
+            for nxt, ex in zip(queries, exact):
                 t0 = time.perf_counter()
                 got = idx.query(nxt, gather=False)
                 times.append(time.perf_counter() - t0)
-                h, t = _recall(idx, nxt, got)
+                h, t = _recall(idx, nxt, got, ex)
                 hits, total = hits + h, total + t
             stats = faiss.cvar.indexIVF_stats
             scanned = stats.ndis / stats.nq if stats.nq else float("nan")
