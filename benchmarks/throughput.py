@@ -427,13 +427,17 @@ class LoopBench:
     core where SB3 and ``sync`` use one."""
 
     def __init__(self, env_id: str, sizes: Sizes, threads: int, optim: dict | None = None,
-                 collections: tuple[str, ...] = ("sync",)) -> None:
+                 collections: tuple[str, ...] = ("sync",), envs: int = 1) -> None:
         from torchrl_hcg.trainers import build_trainer
 
+        if envs not in (1, 2):
+            raise ValueError(f"--c-envs must be 1 or 2 (the cycle's 2 episodes), got {envs}")
+        self.envs = envs
         self.trainers = {}
         for collection in collections:
             cfg = trainer_config(env_id, updates=40, optim=optim)
             cfg["env"]["collection"] = collection
+            cfg["env"]["envs_per_worker"] = envs  # 2: the cycle's 2 episodes side by side in one batched env
             self.trainers[collection] = build_trainer(cfg)
         first = next(iter(self.trainers.values()))
         self.T = first.horizon
@@ -488,7 +492,12 @@ class LoopBench:
         from stable_baselines3.common.noise import NormalActionNoise
 
         gymnasium.register_envs(gymnasium_robotics)
-        env = gymnasium.make(env_id)
+        if self.envs == 1:
+            env = gymnasium.make(env_id)
+        else:  # the cycle's 2 episodes side by side, one policy call per step for both (as ours)
+            from stable_baselines3.common.env_util import make_vec_env
+
+            env = make_vec_env(env_id, n_envs=self.envs, seed=0)
         n_act = env.action_space.shape[-1]
         model = DDPG(
             "MultiInputPolicy",
@@ -499,7 +508,8 @@ class LoopBench:
             batch_size=256,
             tau=0.05,
             gamma=1.0 - 1.0 / self.T,
-            train_freq=(2, "episode"),
+            # 2 episodes a training round; SB3 counts a vectorised env's rounds in steps of all its envs
+            train_freq=(2, "episode") if self.envs == 1 else (2 * self.T // self.envs, "step"),
             gradient_steps=40,
             action_noise=NormalActionNoise(np.zeros(n_act), 0.2 * np.ones(n_act)),
             replay_buffer_class=HerReplayBuffer,
@@ -581,6 +591,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bf16", choices=("auto", "on", "off"), default="auto",
                    help="measure the bf16 modes: auto = only on a CPU with native bf16 (default)")
     p.add_argument("--c-mode", choices=sorted(MODES), default="fp32", help="update mode of ours in (c) (default fp32)")
+    p.add_argument("--c-envs", type=int, choices=(1, 2), default=1,
+                   help="envs stepped side by side in (c), for ours (env.envs_per_worker) and SB3 (a DummyVecEnv): "
+                        "1 (default) or 2, the cycle's 2 episodes at once as baselines' rollout_batch_size 2")
     p.add_argument("--c-collection", nargs="+", choices=("sync", "overlap"), default=["sync", "overlap"],
                    help="env.collection of ours in (c), one row each (default: sync overlap; overlap collects "
                         "in a second process, i.e. on a second core)")
@@ -640,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
             groups["update_5120"].cands["plain-bf16"] = b5120.ref_bf16
     if "c" in args.only and sb3_ok:
         c = LoopBench(args.env, sizes, args.threads, optim=MODES[args.c_mode],
-                      collections=tuple(dict.fromkeys(args.c_collection)))
+                      collections=tuple(dict.fromkeys(args.c_collection)), envs=args.c_envs)
         groups["train_loop"] = Group(c.ref, {col: c.ours(col) for col in c.trainers}, sizes.repeats)
     if "e" in args.only:
         e = PaperLoopBench(args.env, sizes, ["fp32"] + (["bf16"] if bf16 else []))
@@ -723,8 +736,9 @@ def main(argv: list[str] | None = None) -> int:
         v = results["train_loop"]
         for col in c.trainers:
             cores = "1 core" if col == "sync" else "2 cores"
-            row(c.key(col), f"(c) train loop env steps/s, {args.c_mode} {col} ({cores})", v[col], v["ref"],
-                GOALS["train_loop"], "SB3 DDPG + HerReplayBuffer, 1 core", ratios=pairs["train_loop"][col])
+            envs = "" if c.envs == 1 else f", {c.envs} envs"
+            row(c.key(col), f"(c) train loop env steps/s, {args.c_mode} {col} ({cores}{envs})", v[col], v["ref"],
+                GOALS["train_loop"], f"SB3 DDPG + HerReplayBuffer, 1 core{envs}", ratios=pairs["train_loop"][col])
     if "paper_loop" in results:
         v = results["paper_loop"]
         row("paper_loop_fp32", "(e) paper-scale loop env steps/s, fp32", v["ref"], None, None,
@@ -760,6 +774,7 @@ def main(argv: list[str] | None = None) -> int:
         out = {
             "env": args.env, "mode": "quick" if args.quick else "full", "sizes": vars(sizes),
             "machine": info, "versions": vers, "update_modes": {m: MODES[m] for m in modes}, "results": summary,
+            "argv": sys.argv[1:],
             "extra": {k: {"median": median(v), "runs": v} for k, v in extras.items()},
             "elapsed_s": elapsed,
         }
