@@ -371,3 +371,45 @@ class TestSearchPaths:
         index.build(*_clustered(50))
         with pytest.raises(ValueError, match="exclude"):
             index.query(torch.zeros(3, DS), torch.zeros(3, DG), exclude=torch.zeros(2, dtype=torch.long))
+
+
+# ---------------------------------------------------------------------- the range result's order
+class TestRangeResultOrder:
+    """``_order_by_query_distance_id`` must give ``np.lexsort((ids, d2, qid))`` exactly."""
+
+    def test_hand_computed(self):
+        import numpy as np
+
+        from torchrl_hcg.data.neighbour_index import _order_by_query_distance_id
+
+        # query 0: ids 7 (d 0.5), 3 (d 0.25), 9 (d 0.25, from another list: after 3 by id)
+        # query 1: ids 4 (d 0.0), 2 (d 1.0)
+        qid = np.array([0, 0, 0, 1, 1])
+        d2 = np.array([0.5, 0.25, 0.25, 0.0, 1.0], dtype=np.float32)
+        ids = np.array([7, 9, 3, 4, 2])
+        order = _order_by_query_distance_id(qid, d2, ids)
+        assert ids[order].tolist() == [3, 9, 7, 4, 2]
+        assert order.tolist() == np.lexsort((ids, d2, qid)).tolist()
+
+    @pytest.mark.parametrize("case", ["random", "duplicates_in_a_list", "ties_across_lists", "negative_zero"])
+    def test_equals_lexsort(self, case):
+        import numpy as np
+
+        from torchrl_hcg.data.neighbour_index import _order_by_query_distance_id
+
+        rng = np.random.default_rng(0)
+        b, r = 300, 6000
+        qid = np.sort(rng.integers(0, b, r))
+        d2 = (rng.random(r) * 2).astype(np.float32)
+        ids = rng.integers(0, 50_000, r)
+        if case == "duplicates_in_a_list":  # equal distances, ids ascending in the result's order
+            d2[1::2] = d2[0::2][: d2[1::2].size]
+            ids[1::2] = ids[0::2][: ids[1::2].size] + 1
+        elif case == "ties_across_lists":  # equal distances with the larger id first: lexsort's order
+            d2[1::2] = d2[0::2][: d2[1::2].size]
+            ids[1::2] = ids[0::2][: ids[1::2].size] - 1
+        elif case == "negative_zero":
+            d2[::50] = -0.0
+            d2[1::50] = 0.0
+        assert (_order_by_query_distance_id(qid, d2, ids) == np.lexsort((ids, d2, qid))).all()
+        assert _order_by_query_distance_id(qid[:0], d2[:0], ids[:0]).size == 0
