@@ -7,7 +7,8 @@
 Prints, with the same buffer, networks and batch size, each ratio beside its goal:
   (1) one HCG training step (sampler + index query + bound + update) over one HER step,
       median over interleaved repeats of a cycle of 40 steps, for each ``--batch``
-      (goal <= 1.5; the paper's batch, 5120, counts most);
+      (goal <= 1.5; the paper's batch, 5120, counts most); with ``--parts``, where the HCG
+      step's extra time goes (sampler, SIR draw, bound terms, query, neighbours' values);
   (2) the neighbour query latency for a batch of 256 as the HCG step calls it (index,
       distance and mask, ``gather=False``) and its recall@n against the exact Eq. 3
       search (goal <= 5 ms with recall >= 0.9); info rows: the same query gathering the
@@ -198,6 +199,43 @@ def _time_cycle(trainer) -> float:
     return (time.perf_counter() - t0) / trainer.config.updates_per_cycle
 
 
+class _PartTimer:
+    """Accumulates the wall time of some methods of some objects (instance attributes that
+    wrap the bound methods, removed by :meth:`close`); :meth:`per_step` gives ms per gradient
+    step of the cycles timed while :attr:`on`."""
+
+    def __init__(self, parts: dict[str, tuple[object, str]]) -> None:
+        self.total = {name: 0.0 for name in parts}
+        self.steps = 0
+        self.on = False
+        self._patched = []
+        for name, (obj, method) in parts.items():
+            fn = getattr(obj, method)
+
+            def timed(*a, _fn=fn, _name=name, **k):
+                if not self.on:
+                    return _fn(*a, **k)
+                t0 = time.perf_counter()
+                try:
+                    return _fn(*a, **k)
+                finally:
+                    self.total[_name] += time.perf_counter() - t0
+
+            setattr(obj, method, timed)
+            self._patched.append((obj, method))
+
+    def per_step(self) -> dict[str, float]:
+        return {name: 1e3 * t / max(self.steps, 1) for name, t in self.total.items()}
+
+    def reset(self) -> None:
+        self.total = dict.fromkeys(self.total, 0.0)
+        self.steps = 0
+
+    def close(self) -> None:
+        for obj, method in self._patched:
+            delattr(obj, method)
+
+
 def parse_bench_args(doc: str, add_args=None):
     """The options both buffer benchmarks share; sets the torch and FAISS thread counts.
     Returns ``(args, buffer size, repeats)``."""
@@ -234,6 +272,11 @@ def _step_args(ap) -> None:
                          "interleaved with the others, and prints its ratio to the default HCG step")
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
                     help="optim.precision of both trainers (default fp32, the recipe's)")
+    ap.add_argument("--parts", action="store_true",
+                    help="(1) also prints where an HCG step's time goes, in ms per gradient step of the timed "
+                         "cycles: its sampler (of which the curriculum's SIR draw and the p_he count), Eq. 6's "
+                         "bound terms (of which the neighbour query and the neighbours' target values), beside "
+                         "HER's sampler (the timers add a few microseconds a call)")
 
 
 def main() -> None:
@@ -287,24 +330,52 @@ def main() -> None:
     rows = []
     trainers = {"her": her, "hcg": hcg, **({"previous": prev} if prev is not None else {}),
                 **({"other": other} if other is not None else {})}
+    parts = None
+    if args.parts:
+        sampler, est = hcg.replay_buffer.sampler, hcg.loss.hcg_estimator
+        parts = {"hcg": _PartTimer({
+            "sampler": (sampler, "sample"), "SIR draw": (sampler, "curriculum_goals"),
+            "p_he count": (sampler, "_count_hindsight"), "bound terms": (est, "bound_terms"),
+            "query": (est.index, "query"), "neighbour values": (est, "neighbour_values")}),
+            "her": _PartTimer({"sampler": (her.replay_buffer.sampler, "sample")})}
     for b in args.batch:
         times = {name: [] for name in trainers}
         for t in trainers.values():
             t.config.batch_size = b
             _time_cycle(t)  # warm-up
+        for timer in (parts or {}).values():
+            timer.reset()
+            timer.on = True
         for r in range(repeats):
             for name in list(trainers) if r % 2 == 0 else list(trainers)[::-1]:
                 times[name].append(_time_cycle(trainers[name]))
+                if parts is not None and name in parts:
+                    parts[name].steps += trainers[name].config.updates_per_cycle
         m = {name: statistics.median(v) for name, v in times.items()}
+        if parts is not None:
+            for timer in parts.values():
+                timer.on = False
+            ph, pr = parts["hcg"].per_step(), parts["her"].per_step()
+            extra_ms = (m["hcg"] - m["her"]) * 1e3
+            parts_row = (f"(1) parts of the HCG step, batch {b} [ms]", extra_ms, "info", True,
+                         f"HCG - HER per step (medians); mean per step over the timed cycles: sampler "
+                         f"{ph['sampler']:.2f} (HER's {pr['sampler']:.2f}; SIR draw {ph['SIR draw']:.2f}, p_he count "
+                         f"{ph['p_he count']:.2f}), bound terms {ph['bound terms']:.2f} (query {ph['query']:.2f}, "
+                         f"neighbour values {ph['neighbour values']:.2f})")
         rows.append((f"(1) HCG step / HER step, batch {b}", m["hcg"] / m["her"], "<= 1.5", m["hcg"] / m["her"] <= 1.5,
                      f"HCG {m['hcg'] * 1e3:.1f} ms, HER {m['her'] * 1e3:.1f} ms per gradient step "
                      f"(median of {repeats} cycles of 40)"))
+        if parts is not None:
+            rows.append(parts_row)
         if other is not None:
             rows.append((f"(1) HCG with {other_name} / HER, batch {b}", m["other"] / m["her"], "info", True,
                          f"{m['other'] * 1e3:.1f} ms per step; default HCG / this: {m['hcg'] / m['other']:.3f}"))
         if prev is not None:
             rows.append((f"(1) as before 17 Dec / HER, batch {b}", m["previous"] / m["her"], "info", True,
                          f"{m['previous'] * 1e3:.1f} ms per step; HCG now / before: {m['hcg'] / m['previous']:.3f}"))
+
+    for timer in (parts or {}).values():
+        timer.close()
 
     # (2) query latency (as the HCG step calls it, then gathering the payload) and recall@n
     # 5 query batches per repeat, the same ones for every row; the two calls alternate which goes
