@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/neighbour_recall.py --buffer-from PAPER_ROOT/FetchPush-v4/her/seed0
     .venv/bin/python benchmarks/neighbour_recall.py --quick --nprobe 1 2 4 8
     .venv/bin/python benchmarks/neighbour_recall.py --buffer-from RUN --nlist auto 1264 --nprobe 2 4 8 16
+    .venv/bin/python benchmarks/neighbour_recall.py --buffer-from RUN --nprobe 2 4 --recall-target 0.9 0.95
 
 Builds the HCG index as a training run does (``max_index_points`` points of the buffer,
 K-means and IVF) and, for each ``hcg.ivf_nprobe`` value, queries the same batches of 256
@@ -14,9 +15,11 @@ the synthetic episodes, which give far fewer neighbours a query than a run's own
 ``--buffer-from RUN`` reads a FetchPush-v4 run folder's stored episodes (its newest
 verified checkpoint, memmaps read without pickle). ``--nlist`` rebuilds the IVF index over
 the same indexed points with each number of lists (``auto``: the recipe's ``round(sqrt(M))``)
-and prints the rebuild time. Recall does not depend on the load; the times do, so the load
-average is printed with them, and so is the work, which does not: the stored points a query
-scans (FAISS's ``indexIVF_stats.ndis``) and the coarse centroids it is compared with (nlist).
+and prints the rebuild time. ``--recall-target`` rebuilds with ``hcg.ivf_recall_target`` and
+measures the probes the index chose from its own points' recall. Recall does not depend on
+the load; the times do, so the load average is printed with them, and so is the work, which
+does not: the stored points a query scans (FAISS's ``indexIVF_stats.ndis``) and the coarse
+centroids it is compared with (nlist).
 """
 from __future__ import annotations
 
@@ -45,6 +48,9 @@ def _args(ap) -> None:
                     help="the episodes of a FetchPush-v4 run folder's checkpoint instead of synthetic ones")
     ap.add_argument("--nprobe", type=int, nargs="+", default=[1, 2, 4, 8], help="ivf_nprobe values to measure")
     ap.add_argument("--batches", type=int, default=25, help="query batches of 256 next states")
+    ap.add_argument("--recall-target", nargs="+", type=float, default=[], metavar="R",
+                    help="also rebuild with hcg.ivf_recall_target=R (the index picks its probes from its own points' "
+                         "recall) and measure the query at the probes it chose, one row each")
     ap.add_argument("--nlist", nargs="+", type=_nlist, default=["auto"], metavar="N",
                     help="hcg.ivf_nlist values ('auto': round(sqrt(points)), the default), "
                          "each rebuilt over the same points")
@@ -69,14 +75,26 @@ def main() -> None:
     for nlist in args.nlist if ni.index_type == "ivf" else ["auto"]:
         if ni.index_type == "ivf":
             ni.ivf_nlist = None if nlist == "auto" else int(nlist)
+            ni.recall_target = None
             t0 = time.perf_counter()
             ni.build(ni.states, ni.rel_goals, ni.payload)  # the same points, clusters and seed
             build_s = time.perf_counter() - t0
             lists = ni._search_index.nlist
             print(f"ivf_nlist={nlist}: {lists} lists of {ni.num_points / lists:.0f} points on average, "
                   f"index built in {build_s:.2f} s (K-means and IVF training), load {_load()}")
-        for nprobe in args.nprobe if ni.index_type == "ivf" else [None]:
-            if nprobe is not None:
+        settings = [*args.nprobe, *(("target", r) for r in args.recall_target)] if ni.index_type == "ivf" else [None]
+        for nprobe in settings:
+            target = None
+            if isinstance(nprobe, tuple):  # rebuilt with the recall target: it picks the probes
+                target = nprobe[1]
+                ni.recall_target = target
+                t0 = time.perf_counter()
+                ni.build(ni.states, ni.rel_goals, ni.payload)
+                build_s = time.perf_counter() - t0
+                nprobe = ni.nprobe
+                print(f"  ivf_recall_target={target}: {nprobe} probes, recall {ni.measured_recall:.3f} on "
+                      f"{min(ni.recall_queries, ni.num_points)} of the indexed points, index built in {build_s:.2f} s")
+            elif nprobe is not None:
                 ni._search_index.nprobe = nprobe
             hits = total = 0
             times = []
@@ -96,9 +114,13 @@ def main() -> None:
                    "load": _load()}
             if nprobe is not None:
                 row.update(ivf_nlist=lists, build_s=build_s, scanned_per_query=scanned)
+            if target is not None:
+                row.update(recall_target=target, own_points_recall=ni.measured_recall)
             rows.append(row)
             work = f", {scanned:.0f} points scanned + {lists} centroids a query" if nprobe is not None else ""
-            print(f"  ivf_nprobe={nprobe}: recall@n {recall:.3f} (goal >= 0.9 {'PASS' if recall >= 0.9 else 'FAIL'}), "
+            tag = f" (target {target})" if target is not None else ""
+            verdict = "PASS" if recall >= 0.9 else "FAIL"
+            print(f"  ivf_nprobe={nprobe}{tag}: recall@n {recall:.3f} (goal >= 0.9 {verdict}), "
                   f"query {ms:.2f} ms median (min {min(times) * 1e3:.2f}; goal <= 5){work}, load {_load()}")
     per_query = exact_total / (256 * len(queries)) if exact_total is not None else float("nan")
     print(f"exact Eq. 3 neighbours a query: {per_query:.2f} (over {len(queries)} x 256 queries)")

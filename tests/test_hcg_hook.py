@@ -141,3 +141,23 @@ def test_neighbour_values_follow_every_target_update():
         trainer.collector.shutdown()
     assert checked, "no loss call found cached neighbour values: the check never ran"
     assert not stale, f"neighbour values cached before a target update were used at gradient steps {stale}"
+
+
+def test_ivf_recall_target_reaches_the_index_and_the_metrics():
+    # 1,000 transitions of 20-step episodes over an IVF index (flat only up to 200 points)
+    cfg = _cfg(hcg={"ivf_recall_target": 0.9, "flat_max_size": 200, "rebuild_every": 1}, epochs=1,
+               cycles_per_epoch=5, updates_per_cycle=2, batch_size=64, test_episodes=1, episodes_per_cycle=10)
+    trainer = build_trainer(cfg)
+    index = trainer.hooks[0].index.index
+    assert index.recall_target == 0.9
+    trainer.train()
+    assert index.index_type == "ivf" and index.measured_recall is not None
+    assert index.measured_recall >= 0.9 or index.nprobe == index._search_index.nlist
+    metrics = trainer.hooks[0].metrics()
+    assert metrics["hcg/ivf_nprobe"] == index.nprobe and metrics["hcg/ivf_recall"] == index.measured_recall
+    # without the target the keys are absent (the metrics of every earlier run stay as they were)
+    plain = build_trainer(_cfg(hcg={"flat_max_size": 200, "rebuild_every": 1}, epochs=1, cycles_per_epoch=5,
+                               updates_per_cycle=2, batch_size=64, test_episodes=1, episodes_per_cycle=10))
+    plain.train()
+    assert plain.hooks[0].index.index.index_type == "ivf"
+    assert "hcg/ivf_nprobe" not in plain.hooks[0].metrics()

@@ -413,3 +413,56 @@ class TestRangeResultOrder:
             d2[1::50] = 0.0
         assert (_order_by_query_distance_id(qid, d2, ids) == np.lexsort((ids, d2, qid))).all()
         assert _order_by_query_distance_id(qid[:0], d2[:0], ids[:0]).size == 0
+
+
+# ---------------------------------------------------------------------- recall_target
+def _recall_on_own_points(index, nprobe):
+    """recall@n of ``query`` at ``nprobe`` probes on the points ``recall_target`` measures."""
+    q = torch.randperm(index.num_points, generator=torch.Generator().manual_seed(index.seed + 1))[
+        : index.recall_queries
+    ]
+    exact = index.exact_query(index.states[q], index.rel_goals[q], exclude=q)
+    saved = index._search_index.nprobe
+    index._search_index.nprobe = nprobe
+    index._saturated_share = 0.0
+    got = index.query(index.states[q], index.rel_goals[q], exclude=q, gather=False)
+    index._search_index.nprobe = saved
+    hits = sum(
+        len(set(got["index"][i][got["mask"][i]].tolist()) & set(exact["index"][i][exact["mask"][i]].tolist()))
+        for i in range(q.numel())
+    )
+    return hits / int(exact["mask"].sum())
+
+
+class TestRecallTarget:
+    def test_fewest_doubled_probes_reaching_the_target(self):
+        s, g = _clustered(20_000, num_blobs=40, spread=0.6, seed=21)
+        index = NeighbourIndex(num_neighbours=8, radius=2.0, flat_max_size=1000, ivf_nprobe=1, recall_target=0.97)
+        index.build(s, g)
+        assert index.index_type == "ivf" and index.nprobe > 1  # one probe is not enough on this data
+        chosen = index.nprobe
+        # the measured recall is the recall of query() at that count on the same points; half as
+        # many probes miss the target
+        assert index.measured_recall == pytest.approx(_recall_on_own_points(index, chosen))
+        assert index.measured_recall >= 0.97
+        assert _recall_on_own_points(index, chosen // 2) < 0.97
+        # the same points and seed choose the same count
+        again = NeighbourIndex(num_neighbours=8, radius=2.0, flat_max_size=1000, ivf_nprobe=1, recall_target=0.97)
+        again.build(s, g)
+        assert again.nprobe == chosen and again.measured_recall == index.measured_recall
+
+    def test_off_by_default_and_on_flat(self):
+        s, g = _clustered(20_000, seed=3)
+        index = NeighbourIndex(flat_max_size=1000, ivf_nprobe=3)
+        index.build(s, g)
+        assert index.nprobe == 3 and index.measured_recall is None
+        flat = NeighbourIndex(recall_target=0.9)
+        flat.build(*_clustered(500))
+        assert flat.index_type == "flat" and flat.nprobe is None and flat.measured_recall is None
+
+    def test_bad_values(self):
+        for bad in (0, 0.0, 1.5, -0.1, True, "0.9"):
+            with pytest.raises(ValueError, match="recall_target"):
+                NeighbourIndex(recall_target=bad)
+        with pytest.raises(ValueError, match="recall_queries"):
+            NeighbourIndex(recall_queries=0)

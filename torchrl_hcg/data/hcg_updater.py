@@ -207,6 +207,10 @@ class HCGUpdater:
         self.episodes_since = 0
         self._stats["hcg/index_points"] = self.index.num_points
         self._stats["hcg/index_build_s"] = self.index.last_build_s
+        nn_index = getattr(self.index, "index", None)
+        if getattr(nn_index, "measured_recall", None) is not None:  # hcg.ivf_recall_target chose the probes
+            self._stats["hcg/ivf_nprobe"] = nn_index.nprobe
+            self._stats["hcg/ivf_recall"] = nn_index.measured_recall
 
     def invalidate_cache(self) -> None:
         """Drops the loss's cached neighbour values, and nothing else: call it after a target

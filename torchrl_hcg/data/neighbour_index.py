@@ -144,6 +144,15 @@ class NeighbourIndex:
             FAISS's share of the query halved). On a paper-scale FetchPush run's own buffer,
             where queries have far more neighbours, ``2`` gave 0.85 and ``4`` 0.97
             (``benchmarks/neighbour_recall.py --buffer-from RUN``, benchmarks/README.md).
+        recall_target: ``None`` (default) keeps ``ivf_nprobe``. A float in ``(0, 1]``: after
+            each IVF build the index measures its recall@n against :meth:`exact_query` on
+            ``recall_queries`` of its own points (each query excluding itself; stored states
+            are what next states look like) at ``ivf_nprobe`` probes and twice as many until
+            the recall reaches the target or every list is probed, and keeps the first count
+            that reaches it (:attr:`nprobe`, :attr:`measured_recall`). Deterministic for the
+            same points and seed; the measurement costs one exact search of the queries and
+            a few approximate ones a build.
+        recall_queries: the number of stored points queried by ``recall_target``. Default ``256``.
         search: ``"knn"`` (default) or ``"range"``, see the module docstring. ``"knn"``
             returns the neighbours of the ``candidate_factor * n`` rule, whatever path the
             search takes; ``"range"`` may find more (recall against :meth:`exact_query` at
@@ -183,6 +192,8 @@ class NeighbourIndex:
         flat_max_size: int = 4096,
         ivf_nlist: int | None = None,
         ivf_nprobe: int = 2,
+        recall_target: float | None = None,
+        recall_queries: int = 256,
         search: str = "knn",
         kmeans_niter: int = 20,
         max_train_points: int = 100_000,
@@ -199,12 +210,17 @@ class NeighbourIndex:
             ("candidate_factor", candidate_factor, 1),
             ("flat_max_size", flat_max_size, 0),
             ("ivf_nprobe", ivf_nprobe, 1),
+            ("recall_queries", recall_queries, 1),
             ("kmeans_niter", kmeans_niter, 1),
             ("max_train_points", max_train_points, 1),
             ("min_points", min_points, 1),
         ):
             if not isinstance(value, int) or isinstance(value, bool) or value < lo:
                 raise ValueError(f"{name} must be an int >= {lo}, got {value!r}.")
+        if recall_target is not None and not (
+            isinstance(recall_target, (int, float)) and not isinstance(recall_target, bool) and 0 < recall_target <= 1
+        ):
+            raise ValueError(f"recall_target must be None or a float in (0, 1], got {recall_target!r}.")
         if ivf_nlist is not None and (not isinstance(ivf_nlist, int) or ivf_nlist < 1):
             raise ValueError(f"ivf_nlist must be None or an int >= 1, got {ivf_nlist!r}.")
         self.state_weight = float(state_weight)
@@ -215,6 +231,8 @@ class NeighbourIndex:
         self.flat_max_size = flat_max_size
         self.ivf_nlist = ivf_nlist
         self.ivf_nprobe = ivf_nprobe
+        self.recall_target = None if recall_target is None else float(recall_target)
+        self.recall_queries = recall_queries
         self.search = search
         self.kmeans_niter = kmeans_niter
         self.max_train_points = max_train_points
@@ -232,6 +250,7 @@ class NeighbourIndex:
         self._index_type: str | None = None
         self._max_sqnorm = 0.0  # largest squared norm of a stored embedding
         self._saturated_share = 0.0  # share of the last knn query's rows with > n_cand points within eps1
+        self.measured_recall: float | None = None  # recall@n of the last build's recall_target measurement
 
     # ------------------------------------------------------------------ properties
     @property
@@ -266,6 +285,12 @@ class NeighbourIndex:
     def index_type(self) -> str | None:
         """``"flat"``, ``"ivf"`` or ``None`` (empty)."""
         return self._index_type
+
+    @property
+    def nprobe(self) -> int | None:
+        """The IVF lists a query probes (``ivf_nprobe``, or the count ``recall_target`` chose);
+        ``None`` unless the index is IVF."""
+        return int(self._search_index.nprobe) if self._index_type == "ivf" else None
 
     @property
     def state_dim(self) -> int | None:
@@ -401,9 +426,50 @@ class NeighbourIndex:
             self._index_type = "ivf"
         index.add(emb_np)
         self._search_index = index
+        self.measured_recall = None
+        if self._index_type == "ivf" and self.recall_target is not None:
+            self._tune_nprobe(emb_np)
         logger.debug(
             "NeighbourIndex built: %d points, %d clusters, %s search index.", m, k, self._index_type
         )
+
+    def _tune_nprobe(self, emb_np: np.ndarray) -> None:
+        """``recall_target``: the fewest probes (``ivf_nprobe``, doubled) reaching the target recall.
+
+        The exact neighbours of the sampled points come from a flat FAISS range search over the
+        embedded points (every Eq. 3 neighbour lies within ``eps1`` there), reranked by Eq. 3:
+        the neighbours of :meth:`exact_query` (up to the order of equal distances), at the cost
+        of one matrix product instead of ``exact_query``'s elementwise distances."""
+        index, m = self._search_index, self.num_points
+        gen = torch.Generator().manual_seed(self.seed + 1)
+        q = torch.randperm(m, generator=gen)[: self.recall_queries]
+        qs, qg = self.states[q], self.rel_goals[q]
+        emb_q = np.ascontiguousarray(emb_np[q.numpy()])
+        thresh = self._range_threshold(emb_q)
+        if math.isfinite(thresh):
+            flat = faiss.IndexFlatL2(emb_np.shape[1])
+            flat.add(emb_np)
+            lims, _, ids = flat.range_search(emb_q, thresh)
+            del flat
+            truth, _ = self._select_ragged(qs, qg, lims.astype(np.int64), torch.from_numpy(ids), q)
+        else:  # no radius: the n nearest by Eq. 3
+            truth = self.exact_query(qs, qg, exclude=q)["index"]
+        total = int((truth >= 0).sum())
+        saved = self._saturated_share
+        nprobe = min(self.ivf_nprobe, index.nlist)
+        while True:
+            index.nprobe = nprobe
+            self._saturated_share = 0.0
+            idx, _ = self._search_neighbours(qs, qg, q)
+            hits = ((idx.unsqueeze(-1) == truth.unsqueeze(-2)) & (truth >= 0).unsqueeze(-2)).any(-1).sum()
+            recall = 1.0 if total == 0 else int(hits) / total
+            if recall >= self.recall_target or nprobe >= index.nlist:
+                break
+            nprobe = min(2 * nprobe, index.nlist)
+        self._saturated_share = saved
+        self.measured_recall = recall
+        logger.debug("NeighbourIndex: ivf nprobe %d of %d lists, recall@%d %.3f on %d of its points (target %.3f).",
+                     nprobe, index.nlist, self.num_neighbours, recall, q.numel(), self.recall_target)
 
     # ------------------------------------------------------------------ assign
     def assign(self, states: Tensor, rel_goals: Tensor) -> Tensor:

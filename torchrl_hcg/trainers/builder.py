@@ -597,6 +597,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         flat_max_size=h.flat_max_size,
         ivf_nlist=h.ivf_nlist,
         ivf_nprobe=h.ivf_nprobe,
+        recall_target=None if h.ivf_recall_target is None else float(h.ivf_recall_target),
     )
     # hcg.max_index_points: an int, or null / "all" = the whole buffer
     max_points = None if h.max_index_points in (None, "all") else int(h.max_index_points)

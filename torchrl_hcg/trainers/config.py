@@ -315,6 +315,9 @@ class HCGConfig:
     flat_max_size: int = _f(4096, ge=1)  # flat FAISS index up to this many points, IVF above
     ivf_nlist: int | None = _f(None, ge=1)  # IVF lists; null: round(sqrt(points))
     ivf_nprobe: int = _f(2, ge=1)
+    # null: ivf_nprobe probes. A recall@n in (0, 1]: after each IVF build, the fewest probes (ivf_nprobe,
+    # doubled) whose recall against the exact Eq. 3 search on 256 of the indexed points reaches it
+    ivf_recall_target: float | None = _f(None, gt=0, le=1)
 
 
 @dataclass
