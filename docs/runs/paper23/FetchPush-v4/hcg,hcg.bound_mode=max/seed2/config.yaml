@@ -1,7 +1,7 @@
 seed: 2
 device: cpu
-threads: 2
-resume: null
+threads: 1
+resume: runs/FetchPush-v4/hcg,hcg.bound_mode=max/seed2
 overwrite: false
 env:
   name: FetchPush-v4
