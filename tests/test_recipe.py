@@ -114,6 +114,7 @@ def _cpu_key() -> str:
 REFERENCES = {
     "GenuineIntel-avx512": ROOT / "docs" / "runs" / "ablation_reach",
     "AuthenticAMD-avx2": ROOT / "tests" / "data" / "reproduce" / "AuthenticAMD-avx2",
+    "AuthenticAMD-avx512": ROOT / "tests" / "data" / "reproduce" / "AuthenticAMD-avx512",
 }
 
 
