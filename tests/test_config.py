@@ -106,7 +106,8 @@ def test_merge_fills_defaults_under_a_partial_config():
     ({"explore": {"initial_random_steps": -1}}, r"explore\.initial_random_steps=-1 is not allowed"),
     ({"replay": {"actual_warm_up": 2.5}}, r"Config field replay\.actual_warm_up: Value '2\.5' of type 'float'"),
     ({"envs": {"name": "FetchPush-v4"}}, r"Config field envs is unknown"),
-    ({"hcg": {"ivf_recall_target": 1.5}}, r"hcg\.ivf_recall_target=1\.5 is not allowed; expected a number > 0 and <= 1\."),
+    ({"hcg": {"ivf_recall_target": 1.5}},
+     r"hcg\.ivf_recall_target=1\.5 is not allowed; expected a number > 0 and <= 1\."),
 ])
 def test_bad_values_name_the_dotted_field_and_what_is_allowed(over, pattern):
     with pytest.raises(ValueError, match=pattern):
