@@ -508,7 +508,8 @@ class LoopBench:
             batch_size=256,
             tau=0.05,
             gamma=1.0 - 1.0 / self.T,
-            # 2 episodes a training round; SB3 counts a vectorised env's rounds in steps of all its envs
+            # 2 episodes a training round: with n envs SB3 trains every k vectorised steps (k * n env
+            # steps) and refuses an episode count, so k = 2T / n
             train_freq=(2, "episode") if self.envs == 1 else (2 * self.T // self.envs, "step"),
             gradient_steps=40,
             action_noise=NormalActionNoise(np.zeros(n_act), 0.2 * np.ones(n_act)),

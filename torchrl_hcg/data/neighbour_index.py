@@ -89,7 +89,7 @@ def _order_by_query_distance_id(qid: np.ndarray, d2: np.ndarray, ids: np.ndarray
     """``np.lexsort((ids, d2, qid))`` of a range search's result: by query, then distance, then id.
 
     One stable sort of an int64 key ``qid << 32 | bits(d2)`` does it (a float32 >= 0 orders as
-    its bit pattern), about 20x faster than ``lexsort`` on 3,500 entries. Entries of equal query
+    its bit pattern), where ``lexsort`` sorts three keys. Entries of equal query
     and distance keep their order, which is ascending id wherever they come from one IVF list
     (ids ascend within a list; duplicate points share a list); otherwise, or for a negative or
     ``-0.0`` distance, the ``lexsort`` itself is returned, so the result is always lexsort's.
