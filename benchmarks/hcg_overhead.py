@@ -9,6 +9,9 @@ Prints, with the same buffer, networks and batch size, each ratio beside its goa
       median over interleaved repeats of a cycle of 40 steps, for each ``--batch``
       (goal <= 1.5; the paper's batch, 5120, counts most); with ``--parts``, where the HCG
       step's extra time goes (sampler, SIR draw, bound terms, query, neighbours' values);
+      with ``--sample-block both``, also both steps with ``optim.sample_block`` (a cycle's
+      batches in one draw; HCG's neighbour search and neighbours' target values once per
+      target update, ``HCGDDPGLoss.prefetch``);
   (2) the neighbour query latency for a batch of 256 as the HCG step calls it (index,
       distance and mask, ``gather=False``) and its recall@n against the exact Eq. 3
       search (goal <= 5 ms with recall >= 0.9); info rows: the same query gathering the
@@ -272,6 +275,10 @@ def _step_args(ap) -> None:
                          "interleaved with the others, and prints its ratio to the default HCG step")
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "auto"),
                     help="optim.precision of both trainers (default fp32, the recipe's)")
+    ap.add_argument("--sample-block", default="off", choices=("off", "on", "both"),
+                    help="optim.sample_block of the trainers timed in (1): off (default, the recipe's), on (a "
+                         "cycle's batches drawn in one call; HCG searches and computes the neighbours' values "
+                         "once per target update), or both (HER and HCG each way, interleaved: four trainers)")
     ap.add_argument("--parts", action="store_true",
                     help="(1) also prints where an HCG step's time goes, in ms per gradient step of the timed "
                          "cycles: its sampler (of which the curriculum's SIR draw and the p_he count), Eq. 6's "
@@ -287,9 +294,9 @@ def main() -> None:
           f"load average {_load()}")
     print(f"torch {torch.__version__}, faiss {faiss.__version__}, python {platform.python_version()}")
     print(f"buffer: {size} transitions ({n_eps} {source} episodes), batch {args.batch}, "
-          f"optim.precision={args.precision}")
+          f"optim.precision={args.precision}, optim.sample_block={args.sample_block}")
 
-    optim = {"precision": args.precision}
+    optim = {"precision": args.precision, "sample_block": args.sample_block == "on"}
     extra = {"neighbour_dtype": args.neighbour_dtype}
     if args.ivf_nprobe is not None:
         extra["ivf_nprobe"] = args.ivf_nprobe
@@ -297,6 +304,14 @@ def main() -> None:
     hcg = _trainer("hcg", size, 0, extra, batch=args.batch[0], optim=optim)
     _fill(her, n_eps, episodes)
     _fill(hcg, n_eps, episodes)
+    blocks = {}
+    if args.sample_block == "both":  # the same two trainers with optim.sample_block, interleaved with them
+        blocks = {"her_block": _trainer("her", size, 0, {}, batch=args.batch[0], optim={**optim, "sample_block": True}),
+                  "hcg_block": _trainer("hcg", size, 0, extra, batch=args.batch[0],
+                                        optim={**optim, "sample_block": True})}
+        for t in blocks.values():
+            _fill(t, n_eps, episodes)
+        _index_and_curriculum(blocks["hcg_block"])
     prev = None
     if args.compare_previous:
         prev = _trainer("hcg", size, 0, extra, batch=args.batch[0], optim=optim)
@@ -328,7 +343,7 @@ def main() -> None:
 
     # (1) training step ratio at each batch size, interleaved
     rows = []
-    trainers = {"her": her, "hcg": hcg, **({"previous": prev} if prev is not None else {}),
+    trainers = {"her": her, "hcg": hcg, **blocks, **({"previous": prev} if prev is not None else {}),
                 **({"other": other} if other is not None else {})}
     parts = None
     if args.parts:
@@ -336,7 +351,8 @@ def main() -> None:
         parts = {"hcg": _PartTimer({
             "sampler": (sampler, "sample"), "SIR draw": (sampler, "curriculum_goals"),
             "p_he count": (sampler, "_count_hindsight"), "bound terms": (est, "bound_terms"),
-            "query": (est.index, "query"), "neighbour values": (est, "neighbour_values")}),
+            "query": (est.index, "query"), "neighbour values": (est, "neighbour_values"),
+            "prefetch": (est, "prefetch")}),
             "her": _PartTimer({"sampler": (her.replay_buffer.sampler, "sample")})}
     for b in args.batch:
         times = {name: [] for name in trainers}
@@ -360,13 +376,20 @@ def main() -> None:
             parts_row = (f"(1) parts of the HCG step, batch {b} [ms]", extra_ms, "info", True,
                          f"HCG - HER per step (medians); mean per step over the timed cycles: sampler "
                          f"{ph['sampler']:.2f} (HER's {pr['sampler']:.2f}; SIR draw {ph['SIR draw']:.2f}, p_he count "
-                         f"{ph['p_he count']:.2f}), bound terms {ph['bound terms']:.2f} (query {ph['query']:.2f}, "
-                         f"neighbour values {ph['neighbour values']:.2f})")
+                         f"{ph['p_he count']:.2f}), bound terms {ph['bound terms']:.2f}, prefetch "
+                         f"{ph['prefetch']:.2f}; query {ph['query']:.2f} and neighbour values "
+                         f"{ph['neighbour values']:.2f} in either")
         rows.append((f"(1) HCG step / HER step, batch {b}", m["hcg"] / m["her"], "<= 1.5", m["hcg"] / m["her"] <= 1.5,
                      f"HCG {m['hcg'] * 1e3:.1f} ms, HER {m['her'] * 1e3:.1f} ms per gradient step "
                      f"(median of {repeats} cycles of 40)"))
         if parts is not None:
             rows.append(parts_row)
+        if blocks:
+            r_block = m["hcg_block"] / m["her_block"]
+            rows.append((f"(1) HCG step / HER step, batch {b}, sample_block", r_block, "<= 1.5", r_block <= 1.5,
+                         f"HCG {m['hcg_block'] * 1e3:.1f} ms, HER {m['her_block'] * 1e3:.1f} ms per gradient step; "
+                         f"block / per-step draws: HCG {m['hcg_block'] / m['hcg']:.3f}, "
+                         f"HER {m['her_block'] / m['her']:.3f}"))
         if other is not None:
             rows.append((f"(1) HCG with {other_name} / HER, batch {b}", m["other"] / m["her"], "info", True,
                          f"{m['other'] * 1e3:.1f} ms per step; default HCG / this: {m['hcg'] / m['other']:.3f}"))

@@ -318,3 +318,50 @@ def test_hcg_estimator_state_dict_is_only_gamma():
     loss = _loss(eps2=3.0, lipschitz=2.0)
     loss.value_target(_batch([2.0]))
     assert [k for k in loss.state_dict() if k.startswith("_value_estimator")] == ["_value_estimator.gamma"]
+
+
+def _carry(loss, batch, index, distance):
+    """Gives ``batch`` neighbours of its next states to carry, stamped as current."""
+    carried = loss.index.stamped_query(batch["next"])
+    n = carried["index"].shape[-1]
+    carried["index"] = torch.tensor([index + [-1] * (n - len(index))])
+    carried["distance"] = torch.tensor([distance + [float("inf")] * (n - len(distance))])
+    carried["mask"] = carried["index"] >= 0
+    batch["next", "neighbours"] = carried
+    return batch
+
+
+def test_the_estimator_reads_current_carried_neighbours_and_searches_past_stale_ones():
+    # s=2 carrying P2 alone (d=0.7): F = 1/|-2 - -1.5| = 2 <= 3, bound = Q(P2, a2) - L d2 = -2.5 - 1.4 = -3.9,
+    # target = -1 + 0.9 * -3.9 = -4.51; the search itself finds P1 and P2: -3.25 (test above)
+    loss = _loss(eps2=3.0, lipschitz=2.0)
+    batch = _carry(loss, _batch([2.0]), [1], [0.7])
+    assert loss.value_target(batch)[0].tolist() == pytest.approx([-4.51])
+    loss.index.version += 1  # another build: the carried result is stale
+    assert loss.value_target(batch)[0].tolist() == pytest.approx([-3.25])
+    loss = _loss(eps2=3.0, lipschitz=2.0)
+    loss.value_estimator.set_keys(neighbours="nb")
+    batch = _carry(loss, _batch([2.0]), [1], [0.7])
+    assert loss.value_target(batch)[0].tolist() == pytest.approx([-3.25])  # carried under another key
+    batch["next", "nb"] = batch["next", "neighbours"]
+    assert loss.value_target(batch)[0].tolist() == pytest.approx([-4.51])
+
+
+@pytest.mark.parametrize("bound_values", ["unfamiliar", "all"])
+def test_prefetch_searches_once_and_fills_the_value_cache(bound_values):
+    loss = _loss(eps2=3.0, lipschitz=2.0, bound_values=bound_values)
+    block = _batch([2.0, 2.2, -4.1])  # neighbours P1+P2, P1+P2 (d 0.3, 0.9), P3
+    calls = []
+    query = loss.index.query
+    loss.index.query = lambda *a, **k: calls.append(1) or query(*a, **k)
+    assert loss.prefetch(block) is block and len(calls) == 1
+    carried = block["next", "neighbours"]
+    assert loss.index.is_current(carried) and carried["mask"].sum(-1).tolist() == [2, 2, 1]
+    # every neighbour's Q'(s^i, g^i, pi'): P1 -2.5, P2 -1.5, P3 4 (Q' = -s at pi = 0), one call
+    assert loss.value_estimator.cached.tolist() == [True, True, True]
+    assert loss.value_estimator.cached_action.tolist() == [bound_values == "all"] * 3
+    targets = [loss.value_target(block[i:i + 1])[0].item() for i in range(3)]
+    assert len(calls) == 1  # the steps read the block's neighbours
+    loss.invalidate_cache()
+    fresh = [loss.value_target(block[i:i + 1].exclude(("next", "neighbours")))[0].item() for i in range(3)]
+    assert targets == pytest.approx(fresh) and targets[0] == pytest.approx(-3.25)

@@ -170,6 +170,25 @@ def test_sample_block_draws_one_block_per_cycle():
     assert 0.0 <= losses["relabel_fraction"] <= 1.0 and "loss_value" in losses
 
 
+@pytest.mark.parametrize("every, sizes", [(None, [[80], [80]]), (2, [[32, 32, 16], [16, 32, 32]])])
+def test_sample_block_prefetches_hcg_up_to_each_target_update(every, sizes):
+    cfg = _cfg(sample_block=True, target_update_every=every)
+    cfg["replay"]["kind"] = "hcg"
+    cfg["trainer"]["updates_per_cycle"] = 5
+    trainer = build_trainer(cfg)
+    seen, carried = [], []
+    prefetch, loss_fn = trainer.loss.prefetch, trainer.loss.forward
+    trainer.loss.prefetch = lambda td: seen[-1].append(td.shape[0]) or prefetch(td)
+    trainer.loss.forward = lambda td: carried.append(trainer.loss.index.is_current(td["next", "neighbours"])) \
+        or loss_fn(td)
+    for _ in range(2):  # the second cycle starts at grad step 5: its first segment ends at step 6
+        trainer.collect()
+        seen.append([])
+        trainer.update()
+    assert seen == sizes and trainer.counters.grad_steps == 10
+    assert carried == [True] * 10  # every step read the neighbours its segment's search wrote
+
+
 @pytest.mark.parametrize(
     "field, value",
     [("precision", "fp16"), ("fused", "yes"), ("compile", "maybe"), ("sample_block", "often")],

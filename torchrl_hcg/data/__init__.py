@@ -6,6 +6,7 @@ from torchrl_hcg.data.hcg_sampler import HCGSampler
 from torchrl_hcg.data.hcg_updater import HCGUpdater, ValidityLoss
 from torchrl_hcg.data.her import HERSampler, read_storage
 from torchrl_hcg.data.neighbour_index import NeighbourIndex
+from torchrl_hcg.data.neighbour_query import NeighbourQuery
 from torchrl_hcg.data.relabel import HERRelabel
 from torchrl_hcg.data.relative_goal import RelativeGoal
 from torchrl_hcg.data.replay_index import ReplayNeighbourIndex
@@ -19,6 +20,7 @@ __all__ = [
     "HERRelabel",
     "HERSampler",
     "NeighbourIndex",
+    "NeighbourQuery",
     "RelativeGoal",
     "ReplayNeighbourIndex",
     "ValidityLoss",

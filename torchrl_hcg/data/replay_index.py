@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import copy
+import hashlib
 import logging
+import threading
 import time
 from typing import Any, Protocol, runtime_checkable
 
@@ -81,6 +83,13 @@ class ReplayNeighbourIndex:
     A query's relative goal is read from ``relative_goal_key`` when the queried tensordict
     holds it (as :class:`~torchrl_hcg.data.RelativeGoal` writes it after relabelling, at the
     root and under ``"next"``) and computed from its goals otherwise.
+
+    Builds and queries hold one lock, so a query from another thread (a
+    ``TensorDictReplayBuffer(prefetch=N)`` worker running :class:`~torchrl_hcg.data.NeighbourQuery`)
+    never sees a half-built index. :meth:`stamped_query` records which build and which
+    normaliser statistics a result came from, and :meth:`is_current` says whether it still
+    holds: a result computed ahead of its use (a prefetched batch, a cycle's block of
+    batches) is used only then.
 
     Args:
         normalizer: the networks' shared normaliser (:class:`GoalFeatureNormalizer`, e.g.
@@ -162,6 +171,16 @@ class ReplayNeighbourIndex:
         self.last_build_s = 0.0
         self.is_hindsight = torch.zeros(0, dtype=torch.bool)
         self._last_build: dict[str, Any] | None = None  # what the last build read: rows, goal rows, normaliser
+        self._lock = threading.RLock()  # builds against queries from other threads (prefetch)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_lock", None)  # a lock neither pickles nor deep-copies
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.RLock()
 
     # ------------------------------------------------------------------ features
     @property
@@ -215,6 +234,10 @@ class ReplayNeighbourIndex:
     @torch.no_grad()
     def rebuild(self, replay_buffer: TensorDictReplayBuffer) -> None:
         """Redraws the indexed set from ``replay_buffer`` and rebuilds clusters and search index."""
+        with self._lock:
+            self._rebuild(replay_buffer)
+
+    def _rebuild(self, replay_buffer: TensorDictReplayBuffer) -> None:
         t0 = time.perf_counter()
         storage = replay_buffer.storage
         if len(storage) == 0:
@@ -266,6 +289,10 @@ class ReplayNeighbourIndex:
         hindsight-goal rows its last build read and the normaliser's statistics then (not
         the built FAISS index, which is derived from them deterministically), its
         generator's state, its version. Tensors and numbers only."""
+        with self._lock:
+            return self._state_dict()
+
+    def _state_dict(self) -> dict[str, Any]:
         return {
             "version": self.version,
             "generator": self.generator.get_state() if self.generator is not None else None,
@@ -277,6 +304,10 @@ class ReplayNeighbourIndex:
         """Restores :meth:`state_dict`, rebuilding the index from ``replay_buffer``'s rows as
         the last build read them (the same index, provided those rows were not overwritten
         since: a buffer that wrapped around gives the index of the rows it now holds)."""
+        with self._lock:
+            self._load_state_dict(state, replay_buffer)
+
+    def _load_state_dict(self, state: dict[str, Any], replay_buffer: TensorDictReplayBuffer) -> None:
         if self.generator is not None and state.get("generator") is not None:
             self.generator.set_state(state["generator"])
         self.version = int(state.get("version", 0))
@@ -309,13 +340,63 @@ class ReplayNeighbourIndex:
         """Neighbours ``[B, n]`` of the augmented states in ``td`` (raw ``observation_key``,
         ``desired_goal_key`` and ``state_goal_key``, or ``relative_goal_key`` when present);
         ``gather=False`` returns only their ``index``, ``distance`` and ``mask``."""
-        s, g = self.td_features(td)
-        return self.index.query(s, g, exclude=exclude, gather=gather)
+        with self._lock:
+            s, g = self.td_features(td)
+            return self.index.query(s, g, exclude=exclude, gather=gather)
+
+    def stats_stamp(self) -> int:
+        """A hash (int64) of the normaliser's statistics (all its buffers), which the search
+        features depend on; ``0`` for a normaliser that is not a module (taken as fixed)."""
+        buffers = getattr(self.normalizer, "named_buffers", None)
+        if buffers is None:
+            return 0
+        digest = hashlib.blake2b(digest_size=8)
+        for name, b in sorted(buffers(), key=lambda nb: nb[0]):
+            digest.update(name.encode())
+            digest.update(b.detach().cpu().contiguous().numpy().tobytes())
+        return int.from_bytes(digest.digest(), "little", signed=True)
+
+    @torch.no_grad()
+    def stamped_query(self, td: TensorDictBase) -> TensorDict:
+        """:meth:`query` (``gather=False``) of the augmented states ``td`` ``[B]`` as a
+        tensordict of batch size ``[B]``: ``index``, ``distance``, ``mask`` ``[B, n]`` and the
+        ``version`` and ``stats`` (:meth:`stats_stamp`) ``[B]`` (int64) of the build and the
+        normaliser statistics it used, which :meth:`is_current` checks. Statistics that
+        changed during the search (an update in another thread) give ``version`` ``-1``:
+        never current. An empty index gives no neighbours (``mask`` all ``False``)."""
+        with self._lock:
+            b = td.batch_size
+            before = self.stats_stamp()
+            if self.is_empty:
+                n = self.index.num_neighbours
+                device = td.device if td.device is not None else torch.device("cpu")
+                nb = {"index": torch.full((*b, n), -1, dtype=torch.long, device=device),
+                      "distance": torch.full((*b, n), float("inf"), device=device),
+                      "mask": torch.zeros((*b, n), dtype=torch.bool, device=device)}
+            else:
+                nb = self.query(td, gather=False)
+            after = self.stats_stamp()
+            device = nb["index"].device
+            return TensorDict({
+                "index": nb["index"], "distance": nb["distance"], "mask": nb["mask"],
+                "version": torch.full(b, self.version if before == after else -1, dtype=torch.int64, device=device),
+                "stats": torch.full(b, after, dtype=torch.int64, device=device),
+            }, batch_size=b)
+
+    def is_current(self, result: TensorDictBase) -> bool:
+        """Whether a :meth:`stamped_query` result still equals a fresh query: made with this
+        index's current build and normaliser statistics, with ``n`` neighbours a row."""
+        with self._lock:
+            version, stats = result.get("version", None), result.get("stats", None)
+            if version is None or stats is None or result.get("index").shape[-1] != self.index.num_neighbours:
+                return False
+            return bool((version == self.version).all()) and bool((stats == self.stats_stamp()).all())
 
     def assign(self, td: TensorDictBase) -> torch.Tensor:
         """Nearest k-means cluster of each augmented state in ``td`` (``-1`` if the index is empty)."""
-        s, g = self.td_features(td)
-        return self.index.assign(s, g)
+        with self._lock:
+            s, g = self.td_features(td)
+            return self.index.assign(s, g)
 
     def __repr__(self) -> str:
         return (

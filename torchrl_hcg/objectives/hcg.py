@@ -213,6 +213,13 @@ class HCGDDPGLoss(GoalDDPGLoss):
         (``with_action=False``: the first alone, the second ``None``)."""
         return self.hcg_estimator.neighbour_values(idx, with_action=with_action)
 
+    def prefetch(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Searches the neighbours of the next states of several coming batches and computes
+        their target values in one batched call each (:meth:`HCGValueEstimator.prefetch
+        <torchrl_hcg.objectives.value.HCGValueEstimator.prefetch>`); the trainer calls it on
+        its block of batches up to the next target update (``optim.sample_block``)."""
+        return self.hcg_estimator.prefetch(tensordict)
+
     # ------------------------------------------------------------------ Eq. 6
     @torch.no_grad()
     def bound_terms(self, tensordict: TensorDictBase) -> dict[str, torch.Tensor]:

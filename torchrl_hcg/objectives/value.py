@@ -166,6 +166,12 @@ class HCGValueEstimator(ClippedTD0Estimator):
     The last call's per-transition terms and their means are in :attr:`last_terms` and
     :meth:`diagnostics` (one estimator per loss, one thread).
 
+    A batch may carry its next states' neighbours at ``("next", tensor_keys.neighbours)``
+    (:class:`~torchrl_hcg.data.NeighbourQuery` writes them at sampling time); they are used
+    while the index says they are current and searched for again otherwise.
+    :meth:`prefetch` searches and computes the neighbour values of several coming batches
+    (a block of gradient steps up to the next target update) in one batched call each.
+
     Keyword Args:
         gamma: discount factor.
         index: the :class:`~torchrl_hcg.data.ReplayNeighbourIndex`.
@@ -205,6 +211,24 @@ class HCGValueEstimator(ClippedTD0Estimator):
         >>> float(est.diagnostics()["hcg/replaced_fraction"])
         0.0
     """
+
+    @dataclass
+    class _AcceptedKeys(ClippedTD0Estimator._AcceptedKeys):
+        """:class:`ClippedTD0Estimator`'s keys and ``neighbours``: where, under ``"next"``, a
+        batch may carry its next states' neighbours (:class:`~torchrl_hcg.data.NeighbourQuery`'s
+        ``out_key``)."""
+
+        advantage: NestedKey = "advantage"
+        value_target: NestedKey = "value_target"
+        value: NestedKey = "state_action_value"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        steps_to_next_obs: NestedKey = "steps_to_next_obs"
+        sample_log_prob: NestedKey | None = None
+        neighbours: NestedKey = "neighbours"
+
+    default_keys = _AcceptedKeys
 
     def __init__(
         self,
@@ -328,7 +352,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
             return {"value": q_policy, "q_policy": q_policy, "replaced": none, "has_neighbours": none,
                     "F": torch.full_like(q_policy, float("inf")), "bound": torch.full_like(q_policy, float("-inf")),
                     "mask": none.unsqueeze(-1)}
-        nb = self.index.query(next_tensordict, gather=False)
+        nb = self._neighbours(next_tensordict)
         mask, ids, dist = nb["mask"], nb["index"], nb["distance"]
         every = self.bound_values == "all"
         q_nb_pi = torch.zeros(mask.shape, device=q_policy.device)
@@ -353,6 +377,38 @@ class HCGValueEstimator(ClippedTD0Estimator):
             value, replaced = q_policy, torch.zeros_like(replaced)
         return {"value": value, "q_policy": q_policy, "replaced": replaced, "has_neighbours": has_nb,
                 "F": F, "bound": bound, "mask": mask, "unfamiliar": flagged}
+
+    def _neighbours(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        """The neighbours the batch carries when they are current, else a new search."""
+        carried = next_tensordict.get(self.tensor_keys.neighbours, None)
+        if carried is not None and self.index.is_current(carried):
+            return carried
+        return self.index.query(next_tensordict, gather=False)
+
+    @torch.no_grad()
+    def prefetch(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Prepares the Eq. 6 terms of the transitions ``tensordict`` (e.g. the next few
+        gradient steps' batches, ``[k * B]``) in one batched call each: the neighbours of
+        their next states (kept if the batch carries current ones, else searched and written
+        at ``("next", tensor_keys.neighbours)``) and the cached target values
+        ``Q'(s^i, g^i, π'(s^i, g^i))`` of all of them (also ``Q'(s^i, g^i, a^i)`` with
+        ``bound_values="all"``). The values stay valid until the target networks move
+        (:meth:`invalidate_cache`), so prefetch no further than the next target update.
+        The steps then take their neighbours from the batch and their values from the cache:
+        the same neighbours and the same values up to rounding (one matrix product of
+        ``k * B`` rows instead of ``k`` of ``B``). Returns ``tensordict``."""
+        if self.index.is_empty:
+            return tensordict
+        nxt = tensordict.get("next")
+        key = self.tensor_keys.neighbours
+        carried = nxt.get(key, None)
+        if carried is None or not self.index.is_current(carried):
+            carried = self.index.stamped_query(nxt)
+            tensordict.set(("next", *((key,) if isinstance(key, str) else key)), carried)
+        mask = carried.get("mask")
+        if mask.any():
+            self.neighbour_values(carried.get("index")[mask], with_action=self.bound_values == "all")
+        return tensordict
 
     def _unfamiliar(self, q_self: torch.Tensor, q_nb: torch.Tensor, dist: torch.Tensor, mask: torch.Tensor,
                     F: torch.Tensor) -> torch.Tensor:

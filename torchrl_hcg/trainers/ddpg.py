@@ -344,7 +344,10 @@ class GoalDDPGTrainer:
         sample_block: draw the cycle's ``updates_per_cycle`` batches as one
             ``replay_buffer.sample(updates_per_cycle * batch_size)`` before the first
             gradient step and train on its consecutive slices. Same distribution, fewer
-            calls, but not the default's per-batch draw order (False, default). A sampler
+            calls, but not the default's per-batch draw order (False, default). A loss
+            with a ``prefetch(tensordict)`` method (:class:`~torchrl_hcg.objectives.HCGDDPGLoss`)
+            is given the slices up to each target update at once (the neighbour search
+            and the neighbours' target values in one call each). A sampler
             with per-step state must count the call as ``updates_per_cycle`` steps
             (:class:`~torchrl_hcg.data.CHERSampler`'s ``step_batch_size``, which the
             builder sets).
@@ -592,13 +595,24 @@ class GoalDDPGTrainer:
         outs: list[TensorDictBase] = []
         masks: list[torch.Tensor] = []
         n, size = self.config.updates_per_cycle, self.config.batch_size
+        every = self.config.target_update_every
         block = None
         if self.sample_block and n:
             with warnings.catch_warnings():  # TorchRL warns that n * size differs from the buffer's batch_size
                 warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
-                block = self.replay_buffer.sample(n * size).split(size)  # one call: views, not copies
+                block = self.replay_buffer.sample(n * size)  # one call; each step trains on a slice (a view)
+        prefetch = getattr(self.loss, "prefetch", None) if block is not None else None
+        segment, seg_start = block, 0
         for i in range(n):
-            batch = block[i] if block is not None else self.replay_buffer.sample(size)
+            if prefetch is not None and (i == 0 or (every is not None and self.counters.grad_steps % every == 0)):
+                # the steps up to the next target update share the target networks: a loss
+                # with a prefetch (HCG's) prepares their batches in one call
+                stop = n if every is None else min(n, i + every - self.counters.grad_steps % every)
+                segment, seg_start = prefetch(block[i * size:stop * size]), i
+            if block is not None:
+                batch = segment[(i - seg_start) * size:(i - seg_start + 1) * size]
+            else:
+                batch = self.replay_buffer.sample(size)
             out = self.loss(batch)
             self.critic_optim.zero_grad(set_to_none=True)
             self.actor_optim.zero_grad(set_to_none=True)
