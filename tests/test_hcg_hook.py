@@ -24,10 +24,14 @@ def _cfg(hcg=None, **trainer):
 
 
 @pytest.mark.slow
-def test_hcg_learns_point_mass_and_reports_diagnostics():
+@pytest.mark.parametrize("sample_block", [False, True])
+def test_hcg_learns_point_mass_and_reports_diagnostics(sample_block):
     # eps2 = 1 (the default before the tied 1/(L*eps1) = 0.2, which on this 25-step task never
-    # fires): the bound replaces targets while the task is learned
-    trainer = build_trainer(_cfg(hcg={"eps2": 1.0}))
+    # fires): the bound replaces targets while the task is learned. With optim.sample_block the
+    # cycle's batches come in one draw and the loss prefetches their neighbours and values
+    cfg = _cfg(hcg={"eps2": 1.0})
+    cfg["optim"]["sample_block"] = sample_block
+    trainer = build_trainer(cfg)
     history = trainer.train()
     last = history[-1]
     assert history[0]["eval/success_rate"] < 0.5
