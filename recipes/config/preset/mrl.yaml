@@ -6,7 +6,7 @@
 # preset=fast left out: 10k steps of uniformly random actions first, no stored desired goals
 # before 25k stored transitions, random actions 0.2 (not 0.1) of the time, action penalty 0.01
 # (baselines 1.0), and a target step every 10 updates (0.05 each, as mrl), not one per cycle.
-# Status: HER on FetchPush-v4 at 300k: 0.91, 0.35, 0.88 (seeds 0-2; docs/runs/preset_mrl, bf16; results.md §7).
+# Status: HER on FetchPush-v4 at 300k: 0.91, 0.35, 0.88 (seeds 0-2; docs/runs/preset_mrl, bf16; results.md §8).
 # A cycle is 2 episodes (100 env steps) and an epoch 50 cycles (5,000 steps): 60 epochs = 300k.
 model:
   layer_norm: true            # mrl: LayerNorm after each hidden layer
