@@ -309,6 +309,8 @@ def test_the_eq6_target_is_the_loss_s_value_estimator():
     with pytest.raises(TypeError, match="not an HCGValueEstimator"):
         loss.eps2 = 1.0
     loss.invalidate_cache()  # a no-op, so HCGUpdater still drives the loss
+    batch = _batch([2.0])
+    assert loss.prefetch(batch) is batch and ("next", "neighbours") not in batch.keys(True)  # and the trainer
     loss.make_value_estimator()
     assert isinstance(loss.value_estimator, HCGValueEstimator) and loss.eps2 == 3.0
 

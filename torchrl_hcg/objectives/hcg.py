@@ -217,8 +217,10 @@ class HCGDDPGLoss(GoalDDPGLoss):
         """Searches the neighbours of the next states of several coming batches and computes
         their target values in one batched call each (:meth:`HCGValueEstimator.prefetch
         <torchrl_hcg.objectives.value.HCGValueEstimator.prefetch>`); the trainer calls it on
-        its block of batches up to the next target update (``optim.sample_block``)."""
-        return self.hcg_estimator.prefetch(tensordict)
+        its block of batches up to the next target update (``optim.sample_block``). A no-op
+        when :meth:`make_value_estimator` replaced the Eq. 6 estimator."""
+        estimator = self.value_estimator
+        return estimator.prefetch(tensordict) if isinstance(estimator, HCGValueEstimator) else tensordict
 
     # ------------------------------------------------------------------ Eq. 6
     @torch.no_grad()
