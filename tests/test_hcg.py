@@ -342,7 +342,9 @@ def test_the_estimator_reads_current_carried_neighbours_and_searches_past_stale_
     loss.index.version += 1  # another build: the carried result is stale
     assert loss.value_target(batch)[0].tolist() == pytest.approx([-3.25])
     loss = _loss(eps2=3.0, lipschitz=2.0)
-    loss.value_estimator.set_keys(neighbours="nb")
+    loss.value_estimator.set_keys(neighbours="nb", reward="reward")  # its own key and TD0's are accepted
+    with pytest.raises(KeyError, match="not an accepted"):
+        loss.value_estimator.set_keys(neighbour="nb")
     batch = _carry(loss, _batch([2.0]), [1], [0.7])
     assert loss.value_target(batch)[0].tolist() == pytest.approx([-3.25])  # carried under another key
     batch["next", "nb"] = batch["next", "neighbours"]

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
 import torch
@@ -53,6 +53,15 @@ def check_bound_values(value: str, name: str = "bound_values") -> str:
     if value not in BOUND_VALUES:
         raise ValueError(f"{name} must be one of {list(BOUND_VALUES)}, got {value!r}.")
     return value
+
+
+def _own_fields(cls: type) -> type:
+    """Repeats the inherited fields' defaults in a keys dataclass's own ``__dict__``, where
+    TorchRL's ``set_keys`` looks a key name up."""
+    for f in fields(cls):
+        if f.name not in cls.__dict__:
+            setattr(cls, f.name, f.default)
+    return cls
 
 
 class ClippedTD0Estimator(TD0Estimator):
@@ -212,20 +221,13 @@ class HCGValueEstimator(ClippedTD0Estimator):
         0.0
     """
 
+    @_own_fields
     @dataclass
     class _AcceptedKeys(ClippedTD0Estimator._AcceptedKeys):
         """:class:`ClippedTD0Estimator`'s keys and ``neighbours``: where, under ``"next"``, a
         batch may carry its next states' neighbours (:class:`~torchrl_hcg.data.NeighbourQuery`'s
         ``out_key``)."""
 
-        advantage: NestedKey = "advantage"
-        value_target: NestedKey = "value_target"
-        value: NestedKey = "state_action_value"
-        reward: NestedKey = "reward"
-        done: NestedKey = "done"
-        terminated: NestedKey = "terminated"
-        steps_to_next_obs: NestedKey = "steps_to_next_obs"
-        sample_log_prob: NestedKey | None = None
         neighbours: NestedKey = "neighbours"
 
     default_keys = _AcceptedKeys
