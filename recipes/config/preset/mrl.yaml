@@ -1,11 +1,10 @@
 # @package _global_
 # preset=mrl (issue 21, item 6): the HER settings of spitis/mrl's Fetch benchmark
 # (experiments/benchmarks/train_her.py, which uses mrl/configs/continuous_off_policy.py:
-# best_slide_config), at the width and batch of preset=fast (3x256 and 1,024 where mrl has
-# 3x512 and 2,000, for a 2-core CPU). It differs from preset=fast by five of mrl's choices that
-# preset=fast left out: 10k steps of uniformly random actions first, no stored desired goals
-# before 25k stored transitions, random actions 0.2 (not 0.1) of the time, action penalty 0.01
-# (baselines 1.0), and a target step every 10 updates (0.05 each, as mrl), not one per cycle.
+# best_slide_config) at 3x256 and batch 1,024 where mrl has 3x512 and 2,000, for a 2-core CPU:
+# futureactual relabelling after a 25k warm-up, LayerNorm, one update per 2 env steps, 10k steps
+# of uniformly random actions first, random actions 0.2 of the time, action penalty 0.01, a
+# target step every 10 updates (docs/method.md "preset=mrl"). preset=fast is this at batch 2,000.
 # Status: HER on FetchPush-v4 at 300k: 0.91, 0.35, 0.88 (seeds 0-2; docs/runs/preset_mrl, bf16; results.md §8).
 # A cycle is 2 episodes (100 env steps) and an epoch 50 cycles (5,000 steps): 60 epochs = 300k.
 model:
