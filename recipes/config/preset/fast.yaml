@@ -4,8 +4,8 @@
 # mrl/configs/continuous_off_policy.py best_slide_config) at mrl's own batch, 2,000 instead of
 # 1,024, with 3x256 networks (mrl 3x512) and bf16 matmuls where the CPU has them natively
 # (optim.precision=auto; fp32 weights, targets and losses). docs/method.md "preset=fast".
-# Status (24 Dec 2026): seed 1 0.74 at 100k (it stayed at 0.1 until 240k at batch 1,024);
-# seeds 0 and 2 running (docs/lab-notes.md §21).
+# Status (24 Dec 2026): HER on FetchPush-v4 at 300k 0.92, 0.93, 0.94, 0.9 first at 165k, 120k,
+# 240k (seeds 0-2, 100 fixed test episodes; docs/runs/preset_fast, results.md §8).
 # Until 24 Dec this name held a candidate without mrl's random start, warm-up, action penalty
 # and target rate (tag fast-21); its one run stayed at the zero-action level through 180k.
 # A cycle is 2 episodes (100 env steps) and an epoch 50 cycles (5,000 steps): 60 epochs = 300k.
