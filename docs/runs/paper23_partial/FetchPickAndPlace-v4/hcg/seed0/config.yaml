@@ -1,7 +1,7 @@
 seed: 0
 device: cpu
-threads: 1
-resume: null
+threads: 2
+resume: runs/FetchPickAndPlace-v4/hcg/seed0
 overwrite: false
 env:
   name: FetchPickAndPlace-v4
