@@ -367,14 +367,7 @@ class ReplayNeighbourIndex:
         with self._lock:
             b = td.batch_size
             before = self.stats_stamp()
-            if self.is_empty:
-                n = self.index.num_neighbours
-                device = td.device if td.device is not None else torch.device("cpu")
-                nb = {"index": torch.full((*b, n), -1, dtype=torch.long, device=device),
-                      "distance": torch.full((*b, n), float("inf"), device=device),
-                      "mask": torch.zeros((*b, n), dtype=torch.bool, device=device)}
-            else:
-                nb = self.query(td, gather=False)
+            nb = self.query(td, gather=False)  # an empty index gives no neighbours
             after = self.stats_stamp()
             device = nb["index"].device
             return TensorDict({

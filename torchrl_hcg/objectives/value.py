@@ -406,7 +406,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         carried = nxt.get(key, None)
         if carried is None or not self.index.is_current(carried):
             carried = self.index.stamped_query(nxt)
-            tensordict.set(("next", *((key,) if isinstance(key, str) else key)), carried)
+            nxt.set(key, carried)  # the batch's own "next" sub-tensordict
         mask = carried.get("mask")
         if mask.any():
             self.neighbour_values(carried.get("index")[mask], with_action=self.bound_values == "all")
