@@ -24,6 +24,7 @@ import torch
 
 from torchrl_hcg.trainers.inspect import bound_by_motion, curriculum_sources, sir_effect
 from torchrl_hcg.trainers.run import load_run
+from torchrl_hcg.utils.run_logger import console_logs_to_stderr
 
 
 def main(argv=None) -> int:
@@ -38,6 +39,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object per run")
     args = ap.parse_args(argv)
+    if args.json:
+        console_logs_to_stderr()  # stdout: JSON lines only
     torch.set_num_threads(1)
     for run in args.runs:
         torch.manual_seed(args.seed)

@@ -27,6 +27,7 @@ import torch
 
 from torchrl_hcg.trainers.inspect import batch_composition
 from torchrl_hcg.trainers.run import load_run
+from torchrl_hcg.utils.run_logger import console_logs_to_stderr
 
 
 def _line(stats: dict) -> str:
@@ -46,6 +47,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object per measurement")
     args = ap.parse_args(argv)
+    if args.json:
+        console_logs_to_stderr()  # stdout: JSON lines only
     torch.set_num_threads(1)
     for run in args.runs:
         try:

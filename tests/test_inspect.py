@@ -112,7 +112,7 @@ def test_inspect_recipe_json(hcg_run):
     out = subprocess.run([sys.executable, str(script), str(hcg_run), "--batches", "2", "--json"],
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
-    report = json.loads(out.stdout.strip().splitlines()[-1])
+    (report,) = [json.loads(line) for line in out.stdout.splitlines()]  # stdout holds the JSON alone
     assert report["bound"]["transitions"] == 2 * 64
     assert set(report["curriculum"]) >= {"all_points", "hindsight_points", "index"}
     missing = subprocess.run([sys.executable, str(script), str(hcg_run / "nope")], capture_output=True, text=True)
@@ -160,7 +160,7 @@ def test_inspect_replay_recipe(cher_run, hcg_run):
     out = subprocess.run([sys.executable, str(script), str(cher_run), str(hcg_run), "--batches", "2",
                           "--learning-steps", "0", "50000", "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
-    rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]  # torchrl logs to stdout
+    rows = [json.loads(line) for line in out.stdout.splitlines()]  # every stdout line is JSON (torchrl's logs on stderr)
     # the CHER run at two learning steps, then its HER reference; the HCG run and its reference
     assert [(r["sampler"], r.get("learning_step")) for r in rows] == [
         ("run", 0), ("run", 50_000), ("her_reference", None), ("run", None), ("her_reference", None)]
@@ -171,7 +171,7 @@ def test_inspect_replay_recipe(cher_run, hcg_run):
                            "cher.num_neighbours=1", "cher.symmetric=false", "cher.subset_size=3"],
                           capture_output=True, text=True)
     assert code.returncode == 0, code.stderr[-2000:]
-    first = json.loads(next(line for line in code.stdout.splitlines() if line.startswith("{")))
+    first = json.loads(code.stdout.splitlines()[0])
     assert "num_neighbours=1" in first["repr"] and "subset_size=3" in first["repr"]
     assert "symmetric=False" in first["repr"] and first["learning_step"] == 2 * 3 * 4
 

@@ -118,7 +118,7 @@ def _panel(ax, curves, *, x: str, y: str, max_x: float | None, title: str,
         xs, med, std, _ = curve_stats(seeds, x=x, y=y, max_x=max_x)
         if not len(xs):
             continue
-        line, = ax.plot(xs, med, label=f"{label} ({len(seeds)} seeds)")
+        line, = ax.plot(xs, med, label=f"{label} ({len(seeds)} seed{'' if len(seeds) == 1 else 's'})")
         ax.fill_between(xs, med - std, med + std, color=line.get_color(), alpha=0.2)
         drawn += 1
     from matplotlib.ticker import EngFormatter

@@ -8,6 +8,7 @@ import logging
 import math
 import os
 import shutil
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,23 @@ BACKENDS = ("csv", "wandb")
 WANDB_MODES = ("offline", "online", "disabled")
 #: what :class:`RunLogger` writes in a run folder (removed by ``overwrite=True``)
 LOG_FILES = ("metrics.jsonl", "metrics.csv", "torchrl_csv")
+
+
+def console_logs_to_stderr(name: str = "torchrl") -> None:
+    """Moves logger ``name``'s console handlers from stdout to stderr.
+
+    TorchRL logs to stdout by default (``TORCHRL_CONSOLE_STREAM`` unset), which mixes its
+    messages into a recipe's ``--json`` output; the inspection recipes call this first, so
+    that their stdout holds only JSON lines.
+
+    Example:
+        >>> console_logs_to_stderr()
+        >>> all(getattr(h, "stream", None) is not sys.stdout for h in logging.getLogger("torchrl").handlers)
+        True
+    """
+    for handler in logging.getLogger(name).handlers:
+        if isinstance(handler, logging.StreamHandler) and handler.stream is sys.stdout:
+            handler.setStream(sys.stderr)
 
 
 def _atomic_write(path: Path, text: str) -> None:
