@@ -160,7 +160,7 @@ def test_inspect_replay_recipe(cher_run, hcg_run):
     out = subprocess.run([sys.executable, str(script), str(cher_run), str(hcg_run), "--batches", "2",
                           "--learning-steps", "0", "50000", "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
-    rows = [json.loads(line) for line in out.stdout.splitlines()]  # every stdout line is JSON (torchrl's logs on stderr)
+    rows = [json.loads(line) for line in out.stdout.splitlines()]  # every stdout line is JSON
     # the CHER run at two learning steps, then its HER reference; the HCG run and its reference
     assert [(r["sampler"], r.get("learning_step")) for r in rows] == [
         ("run", 0), ("run", 50_000), ("her_reference", None), ("run", None), ("her_reference", None)]
