@@ -210,6 +210,14 @@ def test_tied_eps2_needs_a_lipschitz_span():
     validate_config(_cfg(replay__kind="hcg", hcg__lipschitz=0.0, hcg__eps2=1.0))  # a number: as given
 
 
+def test_diagnose_every_needs_the_bound_off():
+    with pytest.raises(ValueError, match=r"hcg\.diagnose_every=50 needs hcg\.lower_bound=false .*allows 1"):
+        validate_config(_cfg(replay__kind="hcg", hcg__diagnose_every=50))
+    with pytest.raises(ValueError, match=r"hcg\.diagnose_every=0 is not allowed; expected a number >= 1"):
+        validate_config(_cfg(replay__kind="hcg", hcg__lower_bound=False, hcg__diagnose_every=0))
+    validate_config(_cfg(replay__kind="hcg", hcg__lower_bound=False, hcg__diagnose_every=50))
+
+
 @pytest.mark.parametrize("kind", ["ebp", "cher"])
 def test_actual_goals_are_refused_outside_her_and_hcg(kind):
     cfg = _cfg(replay__kind=kind, replay__actual_fraction=0.5, env__name="FetchPush-v4")

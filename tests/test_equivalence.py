@@ -12,7 +12,8 @@ bit for bit. The draws can be aligned, so no statistical test is needed:
 * CHER keeping every candidate (``cher.num_candidates = cher.num_selected``, plain greedy)
   returns the candidates, which are HER's draws, in draw order;
 * HCG with ``hcg.curriculum=false`` and ``hcg.lower_bound=false`` uses HER's sampler and the
-  usual target while still building its index and computing (but not using) the bound.
+  usual target while still building its index and computing (but not using) the bound, at
+  every step or (``hcg.diagnose_every``) at every 7th.
 
 The fast test runs 3 cycles; the slow one a whole baselines epoch (50 cycles, 2,000
 updates).
@@ -33,6 +34,9 @@ SETTINGS = {
     "cher_keep_all": {"replay.kind": "cher", "cher.num_candidates": 64, "cher.num_selected": 64,
                       "cher.stochastic": False},
     "hcg_off": {"replay.kind": "hcg", "hcg.curriculum": False, "hcg.lower_bound": False},
+    # the same with Eq. 6's terms computed on every 7th step only (hcg.diagnose_every)
+    "hcg_off_sparse": {"replay.kind": "hcg", "hcg.curriculum": False, "hcg.lower_bound": False,
+                       "hcg.diagnose_every": 7},
 }
 #: metrics only one method logs (its diagnostics), and clocks
 _OWN = ("hcg/", "cher/", "train/hcg/", "train/cher/", "time/", "wall_time")
@@ -112,9 +116,9 @@ def _run_all(cycles: int) -> None:
     for name, over in SETTINGS.items():
         other = _train(_cfg(cycles, **over), zero_energy=name == "ebp_zero")
         _check_equal(her, other, name)
-        if name == "hcg_off":  # HCG's index was built and its bound computed, just not used
+        if name.startswith("hcg_off"):  # HCG's index was built and its bound computed, just not used
             assert other["history"][-1]["train/hcg/replaced_fraction"] == 0.0
-            assert "train/hcg/neighbour_fraction" in other["history"][-1]
+            assert 0.0 <= other["history"][-1]["train/hcg/neighbour_fraction"] <= 1.0  # computed, not NaN
         if name == "ebp_constant":
             assert bool((other["sampler"].energies > 0).all())
 

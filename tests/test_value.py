@@ -209,6 +209,53 @@ def test_hcg_estimator_settings_validated():
         HCGValueEstimator(gamma=0.9, index=index, target_values=None, familiarity="x")
 
 
+def test_diagnose_every_computes_the_terms_on_every_kth_call_only():
+    """With use_bound=False and diagnose_every=3, calls 0, 3, 6 compute Eq. 6's terms (the
+    neighbour search among them) and the others do not; every call returns the next value
+    unchanged, and a skipped call's diagnostics are NaN with the computed call's keys."""
+    from helpers import coded_episodes
+
+    from torchrl_hcg.data import NeighbourIndex, ReplayNeighbourIndex, make_episode_buffer
+    from torchrl_hcg.modules import GoalNormalizer
+
+    T = 10
+    rb = make_episode_buffer(capacity=20 * T, horizon=T)
+    rb.extend(coded_episodes(range(8), T))
+    index = ReplayNeighbourIndex(GoalNormalizer(2, 2), NeighbourIndex(num_clusters=4, radius=100.0),
+                                 generator=torch.Generator().manual_seed(0))
+    index.rebuild(rb)
+    assert not index.is_empty
+    seen = []
+
+    def target_values(pts):
+        seen.append(pts.shape[0])
+        return torch.full(pts.shape, -1.0), (torch.full(pts.shape, -1.0) if "action" in pts else None)
+
+    est = HCGValueEstimator(gamma=0.9, index=index, target_values=target_values, use_bound=False, diagnose_every=3)
+    td = coded_episodes([3], T)[0][:4]
+    nv = torch.tensor([[-2.0], [-30.0], [-0.5], [-4.0]])
+    computed = []
+    for call in range(7):
+        before = len(seen)
+        out = est.bootstrap_value(td, nv)
+        assert torch.equal(out, nv)  # the plain next value, whether or not the terms were computed
+        d = est.diagnostics()
+        assert float(d["hcg/replaced_fraction"]) == 0.0
+        computed.append(not math.isnan(float(d["hcg/mean_neighbours"])))
+        if call % 3:
+            assert len(seen) == before  # no neighbour values asked for
+    assert computed == [True, False, False, True, False, False, True]
+    assert seen  # the computed calls did look up neighbours' values
+    keys = set(est.diagnostics())
+    est.bootstrap_value(td, nv)
+    assert set(est.diagnostics()) == keys  # a cycle's nanmean sees the same keys on every step
+    assert est.prefetch(td) is td and "neighbours" not in td["next"]  # nothing prefetched for skipped steps
+    with pytest.raises(ValueError, match="diagnose_every must be an integer >= 1"):
+        HCGValueEstimator(gamma=0.9, index=index, target_values=None, use_bound=False, diagnose_every=0)
+    with pytest.raises(ValueError, match="allowed only with use_bound=False"):
+        HCGValueEstimator(gamma=0.9, index=index, target_values=None, diagnose_every=2)
+
+
 def test_eps2_defaults_to_the_threshold_tied_to_eq5():
     """eps2=None (the default of the estimator, the loss and the recipe) is 1/(L*eps1), eps1
     the index's radius: 1/(5 * 2) = 0.1 here; 1/(5 * 1) = 0.2 with the recipe's radius 1."""

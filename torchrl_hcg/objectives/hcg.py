@@ -100,6 +100,9 @@ class HCGDDPGLoss(GoalDDPGLoss):
         min_neighbours: the bound applies (and a point counts as valid for the curriculum)
             only with at least this many neighbours.
         use_bound: False gives the plain DDPG target (ablation) while still logging F.
+        diagnose_every: with ``use_bound=False``, F and the other Eq. 6 terms are computed
+            (and logged) on every ``diagnose_every``-th step only; the targets are the same
+            (see :class:`~torchrl_hcg.objectives.value.HCGValueEstimator`).
         bound_values: ``"unfamiliar"`` (default) computes the bound only for the next states it
             can act on, ``"all"`` for every next state with neighbours (the same targets; see
             :class:`~torchrl_hcg.objectives.value.HCGValueEstimator`).
@@ -143,6 +146,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
         min_neighbours: int = 1,
         use_bound: bool = True,
         bound_values: str = "unfamiliar",
+        diagnose_every: int = 1,
         neighbour_dtype: torch.dtype = torch.float32,
         **kwargs,
     ) -> None:
@@ -150,7 +154,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
             raise ValueError(f"neighbour_dtype must be torch.float32 or torch.bfloat16, got {neighbour_dtype}.")
         self._hcg_init = {"index": index, "lipschitz": lipschitz, "eps2": eps2, "bound_mode": bound_mode,
                           "familiarity": familiarity, "min_neighbours": min_neighbours, "use_bound": use_bound,
-                          "bound_values": bound_values}
+                          "bound_values": bound_values, "diagnose_every": diagnose_every}
         super().__init__(actor_network, value_network, **kwargs)
         self.neighbour_dtype = neighbour_dtype
 
@@ -241,7 +245,7 @@ class HCGDDPGLoss(GoalDDPGLoss):
 
 #: the HCG settings the loss keeps on its estimator
 HCG_SETTINGS = ("index", "lipschitz", "eps2", "bound_mode", "familiarity", "min_neighbours", "use_bound",
-                "bound_values")
+                "bound_values", "diagnose_every")
 
 
 def _estimator_setting(name: str) -> property:

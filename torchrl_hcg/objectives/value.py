@@ -198,6 +198,13 @@ class HCGValueEstimator(ClippedTD0Estimator):
         min_neighbours: the bound applies (and a point counts as valid) only with at least
             this many neighbours.
         use_bound: ``False`` keeps the next value (ablation) while still computing F.
+        diagnose_every: with ``use_bound=False``, compute Eq. 6's terms (the neighbour search,
+            the neighbours' values, F) on every ``diagnose_every``-th call only, for the
+            diagnostics; the other calls return the next value unchanged, and their
+            diagnostics are NaN (``hcg/replaced_fraction`` 0), which a ``nanmean`` over a
+            cycle skips. The targets are the same for every value (no random number is
+            drawn there); ``1`` (the default) computes them on every call. With the bound on
+            the terms are needed on every call, so it must be 1.
         bound_values: where Eq. 6's bound is computed: ``"unfamiliar"`` (default) only for the
             next states it can act on, so ``Q'(s^i, g^i, a^i)`` is computed for their neighbours
             alone (one critic row a neighbour instead of two; the targets are the same), or
@@ -245,6 +252,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         min_neighbours: int = 1,
         use_bound: bool = True,
         bound_values: str = "unfamiliar",
+        diagnose_every: int = 1,
         value_network: TensorDictModule | None = None,
         clip_min: float | None = None,
         clip_max: float | None = 0.0,
@@ -265,6 +273,11 @@ class HCGValueEstimator(ClippedTD0Estimator):
             raise ValueError(f"familiarity must be one of {list(FAMILIARITY_RULES)}, got {familiarity!r}.")
         if not isinstance(min_neighbours, int) or isinstance(min_neighbours, bool) or min_neighbours < 1:
             raise ValueError(f"min_neighbours must be an integer >= 1, got {min_neighbours!r}.")
+        if not isinstance(diagnose_every, int) or isinstance(diagnose_every, bool) or diagnose_every < 1:
+            raise ValueError(f"diagnose_every must be an integer >= 1, got {diagnose_every!r}.")
+        if use_bound and diagnose_every != 1:
+            raise ValueError(f"diagnose_every={diagnose_every} skips Eq. 6's terms, which the bound needs on "
+                             "every call; it is allowed only with use_bound=False (give 1).")
         self.index = index
         self.target_values = target_values
         self.lipschitz = float(lipschitz)
@@ -275,6 +288,8 @@ class HCGValueEstimator(ClippedTD0Estimator):
         self.use_bound = bool(use_bound)
         self.last_terms: dict[str, torch.Tensor] = {}
         self.bound_values = check_bound_values(bound_values)
+        self.diagnose_every = diagnose_every
+        self._calls = 0  # bootstrap_value calls, for diagnose_every
         self._values_version = -1
         self._values_pi: torch.Tensor | None = None
         self._values_a: torch.Tensor | None = None
@@ -283,12 +298,13 @@ class HCGValueEstimator(ClippedTD0Estimator):
 
     def hcg_settings(self) -> dict:
         """The HCG keyword arguments of this estimator (``index``, ``target_values``, ``lipschitz``,
-        ``eps2``, ``bound_mode``, ``familiarity``, ``min_neighbours``, ``use_bound``, ``bound_values``), to rebuild it
-        with another ``gamma`` or clipping."""
+        ``eps2``, ``bound_mode``, ``familiarity``, ``min_neighbours``, ``use_bound``, ``bound_values``,
+        ``diagnose_every``), to rebuild it with another ``gamma`` or clipping."""
         return {
             "index": self.index, "target_values": self.target_values, "lipschitz": self.lipschitz,
             "eps2": self.eps2, "bound_mode": self.bound_mode, "familiarity": self.familiarity,
             "min_neighbours": self.min_neighbours, "use_bound": self.use_bound, "bound_values": self.bound_values,
+            "diagnose_every": self.diagnose_every,
         }
 
     # ------------------------------------------------------------------ cache
@@ -399,7 +415,7 @@ class HCGValueEstimator(ClippedTD0Estimator):
         The steps then take their neighbours from the batch and their values from the cache:
         the same neighbours and the same values up to rounding (one matrix product of
         ``k * B`` rows instead of ``k`` of ``B``). Returns ``tensordict``."""
-        if self.index.is_empty:
+        if self.index.is_empty or self._skips_terms():
             return tensordict
         nxt = tensordict.get("next")
         key = self.tensor_keys.neighbours
@@ -411,6 +427,9 @@ class HCGValueEstimator(ClippedTD0Estimator):
         if mask.any():
             self.neighbour_values(carried.get("index")[mask], with_action=self.bound_values == "all")
         return tensordict
+
+    def _skips_terms(self) -> bool:
+        return not self.use_bound and self.diagnose_every > 1
 
     def _unfamiliar(self, q_self: torch.Tensor, q_nb: torch.Tensor, dist: torch.Tensor, mask: torch.Tensor,
                     F: torch.Tensor) -> torch.Tensor:
@@ -425,7 +444,14 @@ class HCGValueEstimator(ClippedTD0Estimator):
 
     @torch.no_grad()
     def bootstrap_value(self, tensordict: TensorDictBase, next_value: torch.Tensor) -> torch.Tensor:
-        """Eq. 6 applied to the next value ``[*B, 1]`` of the transitions ``tensordict``."""
+        """Eq. 6 applied to the next value ``[*B, 1]`` of the transitions ``tensordict``
+        (with ``use_bound=False``, the next value itself; the terms every ``diagnose_every``-th call)."""
+        call, self._calls = self._calls, self._calls + 1
+        if self._skips_terms() and call % self.diagnose_every:
+            q = next_value.squeeze(-1)
+            self.last_terms = {"value": q, "q_policy": q, "replaced": torch.zeros(q.shape, dtype=torch.bool,
+                                                                               device=q.device), "skipped": True}
+            return next_value
         terms = self.bound_terms(tensordict.get("next"), next_value.squeeze(-1))
         self.last_terms = terms
         return terms["value"].reshape(next_value.shape)
@@ -441,7 +467,12 @@ class HCGValueEstimator(ClippedTD0Estimator):
         terms = self.last_terms if terms is None else terms
         if not terms:
             return {}
-        if "unfamiliar" not in terms:  # the index was empty
+        if terms.get("skipped", False) and not self.index.is_empty:  # the keys of a computed call, NaN
+            nan = torch.full((), float("nan"), device=terms["value"].device)
+            keys = ["hcg/neighbour_fraction", "hcg/mean_neighbours", "hcg/mean_F", "hcg/unfamiliar_fraction",
+                    "hcg/unfamiliar_bound_gap"] + (["hcg/bound_gap"] if self.bound_values == "all" else [])
+            return {"hcg/replaced_fraction": torch.zeros((), device=nan.device), **{k: nan for k in keys}}
+        if "unfamiliar" not in terms:  # the index was empty (or, with diagnose_every, is)
             zero = torch.zeros((), device=terms["value"].device)
             return {"hcg/replaced_fraction": zero, "hcg/neighbour_fraction": zero}
         q_policy, F, bound, has_nb, mask = (terms[k] for k in ("q_policy", "F", "bound", "has_neighbours", "mask"))

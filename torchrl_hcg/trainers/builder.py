@@ -108,6 +108,11 @@ def validate_config(cfg: Any) -> DictConfig:
             f"Config field replay.actual_fraction={cfg.replay.actual_fraction} needs hcg.candidate_pool=future; "
             "hcg.candidate_pool=pool already draws stored goals (hcg.pool_candidates) and allows 0."
         )
+    if kind == "hcg" and cfg.hcg.lower_bound and cfg.hcg.diagnose_every != 1:
+        raise ValueError(
+            f"Config field hcg.diagnose_every={cfg.hcg.diagnose_every} needs hcg.lower_bound=false (the bound needs "
+            "Eq. 6's terms at every step); hcg.lower_bound=true allows 1."
+        )
     workers, per_worker, per_cycle = cfg.env.num_workers, cfg.env.envs_per_worker, t.episodes_per_cycle
     if per_cycle % workers:
         raise ValueError(
@@ -644,6 +649,7 @@ def _hcg(cfg: Any, ctx: dict) -> dict:
         min_neighbours=h.min_neighbours,
         use_bound=h.lower_bound,
         bound_values=h.bound_values,
+        diagnose_every=h.diagnose_every,
         neighbour_dtype=dtype,
     )
     hook = HCGHook(

@@ -287,6 +287,10 @@ class HCGConfig:
     # neighbours alone; the same targets, about half the neighbours' critic rows) | all: every next state with
     # neighbours (it also logs train/hcg/bound_gap over all of them, as the runs up to tag paper-25 did)
     bound_values: str = _f("unfamiliar", choices=BOUND_VALUES)
+    # with lower_bound=false: compute (and log) F and the other Eq. 6 terms on every k-th gradient step only,
+    # the same targets at about a HER step's cost (1: every step, as every run up to tag mrl-29 did);
+    # must be 1 with the bound
+    diagnose_every: int = _f(1, ge=1)
     alpha: float = _f(-0.5, ge=-1, le=0)  # skew exponent of p_he
     rebuild_every: int = _f(50, ge=1)  # episodes between index / k-means rebuilds
     curriculum_every: int = _f(10, ge=1)  # cycles between curriculum (GMM) updates
