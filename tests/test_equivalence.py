@@ -145,3 +145,24 @@ def test_a_real_ingredient_does_change_the_batches():
     ):
         other = _train(_cfg(3, **over))
         assert other["digests"] != her["digests"] or other["losses"] != her["losses"], over
+
+
+#: the relabelling and networks of preset=mrl / preset=fast (mrl's "futureactual": half of the
+#: relabelled rows take a stored desired goal once the buffer holds actual_warm_up steps, here
+#: reached in the second cycle; LayerNorm; a target update every 10 steps)
+_PRESET = {"replay.actual_fraction": 0.5, "replay.actual_warm_up": 150, "model.layer_norm": True,
+           "optim.target_update_every": 10}
+
+
+def test_degenerate_hcg_equals_her_under_the_preset_relabelling():
+    """The HCG arms run under preset=fast share HER's futureactual path: with curriculum and
+    bound off (the bound's terms computed, at every step or every 7th) HCG trains to HER's bits
+    there too, and the actual goals do enter the batches."""
+    her = _train(_cfg(3, **_PRESET))
+    assert her["sampler"].actual_fraction == 0.5
+    for name in ("hcg_off", "hcg_off_sparse"):
+        other = _train(_cfg(3, **_PRESET, **SETTINGS[name]))
+        _check_equal(her, other, f"{name} under the preset")
+    plain = _train(_cfg(3, **{**_PRESET, "replay.actual_fraction": 0.0}))
+    # the actual goals change HER's batches (so the equality above covers them)
+    assert plain["digests"][40:] != her["digests"][40:]
