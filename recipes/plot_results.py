@@ -6,11 +6,12 @@ a folder of runs, plus the table of success at fixed budgets.
         --ablation hcg.lipschitz hcg.num_clusters --ablation-out docs/fig3_ablation.png
     python recipes/plot_results.py runs/results_w2 docs/fig2_fetchpush_methods.png \\
         --metrics hcg/entropy_p_he hcg/entropy_p_skewed --metrics-out docs/hcg_curriculum.png
+    python recipes/plot_results.py docs/runs/preset_fast docs/runs/preset_fast_partial fig.png  # two roots, pooled
 
-Runs are read from ``ROOT/<task>/<method>/<seed>/metrics.jsonl`` (the layout the recipe
-writes with ``logger.run_dir=ROOT/<task>/<method>/seed<k>``; ablation variants are the
+Runs are read from ``ROOT/<task>/<method>/<seed>/metrics.jsonl`` under each ROOT given (the
+layout the recipe writes with ``logger.run_dir=ROOT/<task>/<method>/seed<k>``; ablation variants are the
 ``<method>,<key>=<value>`` folders ``recipes/run_grid.py --vary`` writes). The figures are
-also logged to an offline wandb run in ``ROOT/figures`` (``--wandb disabled`` to skip).
+also logged to an offline wandb run in the first ROOT's ``figures`` (``--wandb disabled`` to skip).
 Prints the table of median success at each step budget and the area under the median curve
 to each budget (``torchrl_hcg.utils.tables.budget_table``); ``--intervals BUDGET`` adds the
 IQM over seeds with 95 % stratified-bootstrap intervals and P(method > --reference)
@@ -28,7 +29,8 @@ from torchrl_hcg.utils.tables import budget_table, interval_table_rows, reach_ta
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("root")
+    ap.add_argument("root", nargs="+",
+                    help="run folder(s); the runs of several are pooled (e.g. finished and partial exports)")
     ap.add_argument("out", help="Figure 2 PNG")
     ap.add_argument("--max-steps", type=float, default=None)
     ap.add_argument("--budgets", type=float, nargs="*", default=[25_000, 50_000, 100_000, 200_000])
@@ -52,11 +54,14 @@ def main(argv=None) -> int:
                          "success (IQM [95%% CI]) and P(sooner than --reference)")
     ap.add_argument("--wandb", default="offline", choices=["offline", "online", "disabled"])
     args = ap.parse_args(argv)
-    all_runs = {k: v for k, v in load_runs(args.root, seeds=args.seeds).items()
-                if args.tasks is None or k[0] in args.tasks}
+    try:
+        loaded = load_runs(args.root, seeds=args.seeds)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
+    all_runs = {k: v for k, v in loaded.items() if args.tasks is None or k[0] in args.tasks}
     runs = {k: v for k, v in all_runs.items() if (k[1] in args.methods if args.methods else "," not in k[1])}
     if not runs:
-        raise SystemExit(f"no runs found under {args.root} (expected <task>/<method>/<seed>/metrics.jsonl)")
+        raise SystemExit(f"no runs found under {' '.join(args.root)} (expected <task>/<method>/<seed>/metrics.jsonl)")
     figures = {"figure2_success": plot_curves(runs, args.out, max_x=args.max_steps)}
     print(f"wrote {args.out}")
     print("\n".join(budget_table(runs, args.budgets, max_steps=args.max_steps)))
@@ -91,7 +96,7 @@ def main(argv=None) -> int:
             raise SystemExit(str(err)) from None
         print(f"wrote {out}")
     if args.wandb != "disabled":
-        d = log_figures(Path(args.root) / "figures", figures, wandb_mode=args.wandb)
+        d = log_figures(Path(args.root[0]) / "figures", figures, wandb_mode=args.wandb)
         print(f"figures logged to wandb ({args.wandb}) in {d}")
     return 0
 

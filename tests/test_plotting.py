@@ -148,3 +148,31 @@ def test_load_runs_seed_filter(tmp_path):
         _write(tmp_path, "T", "her", seed, [v])
     assert [rows[0]["eval/success_rate"] for rows in load_runs(tmp_path, seeds=[0, 2])[("T", "her")]] == [0.1, 0.3]
     assert len(load_runs(tmp_path)[("T", "her")]) == 3
+
+
+def test_runs_of_several_roots_are_pooled_and_a_run_in_two_is_refused(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    a, b = tmp_path / "finished", tmp_path / "partial"
+    _write(a, "T", "her", 0, [0.0, 0.4])
+    _write(a, "T", "hcg", 0, [0.1, 0.2])
+    _write(b, "T", "hcg", 1, [0.3, 0.6])  # another seed of hcg
+    _write(b, "T", "hcg,hcg.lower_bound=false", 0, [0.2, 0.8])
+    runs = load_runs([a, b])
+    assert sorted(runs) == [("T", "hcg"), ("T", "hcg,hcg.lower_bound=false"), ("T", "her")]
+    xs, med, _, _ = curve_stats(runs[("T", "hcg")])  # seeds of both roots in one median
+    assert xs.tolist() == [1000, 2000] and med.tolist() == [0.2, 0.4]
+    script = Path(__file__).resolve().parents[1] / "recipes" / "plot_results.py"
+    out = subprocess.run([sys.executable, str(script), str(a), str(b), str(tmp_path / "f.png"), "--budgets", "2000",
+                          "--methods", "her", "hcg", "hcg,hcg.lower_bound=false", "--wandb", "disabled"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "| T | hcg | 2 | 0.40 ± 0.20 | 0.300 | 0.300 (to 2000) | – |" in out.stdout.splitlines()
+    _write(b, "T", "her", 0, [0.0, 0.5])  # the same run under both roots
+    with pytest.raises(ValueError, match=r"run T/her/seed0 is under two roots"):
+        load_runs([a, b])
+    out = subprocess.run([sys.executable, str(script), str(a), str(b), str(tmp_path / "f.png"), "--wandb", "disabled"],
+                         capture_output=True, text=True)
+    assert out.returncode != 0 and "is under two roots" in out.stderr

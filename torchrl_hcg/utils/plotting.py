@@ -75,19 +75,32 @@ def run_folder(root: str | os.PathLike, task: str, method: str, seed: int) -> Pa
 
 
 def load_runs(
-    root: str | os.PathLike, seeds: Sequence[int] | None = None
+    root: str | os.PathLike | Sequence[str | os.PathLike], seeds: Sequence[int] | None = None
 ) -> dict[tuple[str, str], list[list[dict]]]:
     """Reads ``root/<task>/<method>/<seed>/metrics.jsonl`` into ``{(task, method): [rows per seed]}``;
-    with ``seeds``, only the folders ``seed<k>`` for those ``k``."""
+    with ``seeds``, only the folders ``seed<k>`` for those ``k``. ``root`` may be several
+    folders (e.g. finished runs and partial exports): their runs are pooled, and a
+    ``<task>/<method>/<seed>`` found under two of them is an error.
+
+    Raises:
+        ValueError: the same run under two roots.
+    """
+    roots = [root] if isinstance(root, (str, os.PathLike)) else list(root)
     runs: dict[tuple[str, str], list[list[dict]]] = {}
     keep = None if seeds is None else {f"seed{k}" for k in seeds}
-    for path in sorted(Path(root).glob("*/*/*/metrics.jsonl")):
-        task, method = path.parts[-4], path.parts[-3]
-        if keep is not None and path.parts[-2] not in keep:
-            continue
-        rows = read_metrics(path)
-        if rows:
-            runs.setdefault((task, method), []).append(rows)
+    seen: dict[tuple[str, str, str], Path] = {}
+    for r in roots:
+        for path in sorted(Path(r).glob("*/*/*/metrics.jsonl")):
+            task, method, seed = path.parts[-4], path.parts[-3], path.parts[-2]
+            if keep is not None and seed not in keep:
+                continue
+            if (task, method, seed) in seen:
+                raise ValueError(f"run {task}/{method}/{seed} is under two roots: {seen[task, method, seed].parent} "
+                                 f"and {path.parent}; give one of them.")
+            seen[task, method, seed] = path
+            rows = read_metrics(path)
+            if rows:
+                runs.setdefault((task, method), []).append(rows)
     return runs
 
 
@@ -226,8 +239,12 @@ def _config_value(run_dir: Path, key: str):
     return OmegaConf.select(cfg, key)
 
 
+def _roots_text(root) -> str:
+    return str(root) if isinstance(root, (str, os.PathLike)) else " ".join(str(r) for r in root)
+
+
 def ablation_runs(
-    root: str | os.PathLike,
+    root: str | os.PathLike | Sequence[str | os.PathLike],
     key: str,
     *,
     base: str = "hcg",
@@ -240,7 +257,7 @@ def ablation_runs(
     holds, marked "default"), ordered by value, followed by the ``references`` methods.
     Only tasks with at least one variant are kept (a task where only the base and the
     references ran has nothing ablated). ``runs`` is :func:`load_runs` of ``root`` when
-    the caller has read it already.
+    the caller has read it already; ``root`` may be several folders, as for :func:`load_runs`.
 
     Examples:
         >>> import json, os, tempfile
@@ -253,8 +270,8 @@ def ablation_runs(
         >>> list(ablation_runs(root, "hcg.lipschitz"))
         [('T', 'hcg lipschitz=1'), ('T', 'hcg lipschitz=20'), ('T', 'her')]
     """
-    root = Path(root)
-    runs = load_runs(root) if runs is None else runs
+    roots = [Path(root)] if isinstance(root, (str, os.PathLike)) else [Path(r) for r in root]
+    runs = load_runs(roots) if runs is None else runs
     short = key.split(".")[-1]
     found: list[tuple[tuple, tuple[str, str], list[list[dict]]]] = []
     ablated = {task for task, method in runs if method.startswith(f"{base},{key}=")}
@@ -264,7 +281,7 @@ def ablation_runs(
         if method.startswith(f"{base},{key}="):
             value, note = method.split("=", 1)[1], ""
         elif method == base:
-            cfgs = sorted((root / task / method).glob("*/config.yaml"))
+            cfgs = sorted(p for r in roots for p in (r / task / method).glob("*/config.yaml"))
             value = _config_value(cfgs[0].parent, key) if cfgs else None
             if value is None:
                 continue
@@ -285,7 +302,7 @@ def ablation_runs(
 
 
 def plot_ablation(
-    root: str | os.PathLike,
+    root: str | os.PathLike | Sequence[str | os.PathLike],
     keys: Sequence[str],
     path: str | os.PathLike,
     *,
@@ -312,7 +329,8 @@ def plot_ablation(
         selected = ablation_runs(root, key, base=base, references=references, runs=runs)
         if not selected:
             raise ValueError(
-                f"no ablation runs for {key!r} under {root}: expected folders <task>/{base},{key}=<value>/seed<k>"
+                f"no ablation runs for {key!r} under {_roots_text(root)}: "
+                f"expected folders <task>/{base},{key}=<value>/seed<k>"
             )
         per_key[key] = selected
     tasks = sorted({t for selected in per_key.values() for t, _ in selected})
