@@ -8,7 +8,8 @@ written to the run folder, the neighbour index rebuilt from the buffer) and repo
 replay batches drawn as in training:
 
 * how often Eq. 6 replaces the bootstrap value, for transitions that move the achieved
-  goal (the object, in the Fetch object tasks) and for the others;
+  goal (the object, in the Fetch object tasks) and for the others (for a run trained with
+  ``hcg.lower_bound=false``: what it would replace with the bound on, "counterfactual");
 * where the skew of Eq. 8 puts its mass, with p_ve as the run builds it (original and
   hindsight goals) and from hindsight-goal points only;
 * how far the curriculum's SIR draw moves the goals from the draw with a flat curriculum
@@ -49,7 +50,8 @@ def main(argv=None) -> int:
         except FileNotFoundError as err:
             raise SystemExit(str(err)) from None
         try:
-            bound = bound_by_motion(trainer, args.batches)
+            # a run trained without the bound: what the bound would do to its targets
+            bound = bound_by_motion(trainer, args.batches, counterfactual=not trainer.loss.use_bound)
             sources = curriculum_sources(trainer, batches=2 * args.batches,
                                          generator=torch.Generator().manual_seed(args.seed))
             sir = sir_effect(trainer, args.sir_transitions, candidate_pool=args.sir_pool,
@@ -62,9 +64,11 @@ def main(argv=None) -> int:
             print(json.dumps({"run": str(run), "bound": bound, "curriculum": sources, "sir": sir}))
             continue
         print(f"{run} ({int(bound['transitions'])} transitions, {trainer.counters.env_steps:,} env steps)")
-        print(f"  achieved goal moves in {bound['moving']:.3f} of transitions; Eq. 6 replaces "
+        would = " (counterfactual: the run trained with the bound off)" if bound["counterfactual"] else ""
+        print(f"  achieved goal moves in {bound['moving']:.3f} of transitions; Eq. 6 replaces{would} "
               f"{bound['replaced']:.4f} of targets: {bound['replaced_moving']:.4f} of moving, "
-              f"{bound['replaced_static']:.4f} of static ones; mean change {bound['replaced_change']:+.3f}")
+              f"{bound['replaced_static']:.4f} of static ones; mean change {bound['replaced_change']:+.3f} "
+              f"(|change| {bound['replaced_abs_change']:.3f}, {bound['replaced_lowered']:.2f} of them lowered)")
         idx = sources["index"]
         print(f"  {int(idx['original_clusters'])} of {int(idx['clusters'])} clusters hold >90% original-goal points; "
               f"valid fraction {idx['valid_fraction']:.2f}")

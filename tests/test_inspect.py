@@ -74,6 +74,34 @@ def test_bound_by_motion_splits_the_replaced_fraction(hcg_run):
     assert stats["replaced"] == pytest.approx(sum(w * f for w, f in parts if not math.isnan(f)))
 
 
+def test_counterfactual_bound_on_a_bound_off_run(hcg_run):
+    """counterfactual=True gives, on a run with the bound off, the terms of the bound on:
+    the same replaced fraction as the bound-on loss on the same draws, use_bound restored."""
+    trainer = load_run(hcg_run)
+    try:
+        trainer.loss.eps2 = 1e9  # every state with differing neighbours is unfamiliar
+
+        def draws(**kw):  # the same replay draws for each call
+            torch.manual_seed(5)
+            for rng in {id(g): g for g in (trainer.replay_buffer._rng, trainer.replay_buffer.sampler._rng)
+                        if g is not None}.values():
+                rng.manual_seed(5)
+            return bound_by_motion(trainer, batches=3, **kw)
+
+        on = draws()
+        trainer.loss.use_bound = False
+        off = draws()
+        would = draws(counterfactual=True)
+        assert trainer.loss.use_bound is False  # restored
+    finally:
+        trainer.collector.shutdown()
+    assert on["replaced"] > 0 and off["replaced"] == 0.0 and math.isnan(off["replaced_change"])
+    assert would["counterfactual"] == 1.0 and on["counterfactual"] == 0.0
+    for key in ("replaced", "replaced_change", "replaced_lowered", "replaced_abs_change"):
+        assert would[key] == on[key], key
+    assert 0.0 <= on["replaced_lowered"] <= 1.0 and on["replaced_abs_change"] >= abs(on["replaced_change"])
+
+
 def test_curriculum_sources_leaves_the_sampler_as_it_was(hcg_run):
     trainer = load_run(hcg_run)
     try:

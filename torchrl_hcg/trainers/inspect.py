@@ -28,38 +28,57 @@ def hcg_hook(trainer: Any) -> Any:
 
 
 @torch.no_grad()
-def bound_by_motion(trainer: Any, batches: int = 20, *, tol: float = 1e-3) -> dict[str, float]:
+def bound_by_motion(trainer: Any, batches: int = 20, *, tol: float = 1e-3,
+                    counterfactual: bool = False) -> dict[str, float]:
     """How often Eq. 6 replaces the bootstrap value, split by whether the transition moves
     its achieved goal (``|ag_{t+1} - ag_t| > tol``: in the Fetch object tasks, the object
     moves), over ``batches`` replay batches drawn as in training.
 
+    ``counterfactual=True`` on a run trained with the bound off (``hcg.lower_bound=false``):
+    what Eq. 6 would do to that run's targets with the bound on (the loss's ``use_bound``
+    set for these calls and restored after), with its own ``bound_mode`` and thresholds.
+
     Returns the fractions ``moving`` (of transitions), ``replaced`` (of targets),
     ``replaced_moving`` and ``replaced_static`` (of the moving and of the other
-    transitions), and ``replaced_change`` (mean ``value - Q'(s', π'(s'))`` over replaced
-    targets; ``nan`` if none), with ``transitions`` the number drawn.
+    transitions), ``replaced_change`` (mean ``value - Q'(s', π'(s'))`` over replaced
+    targets; ``nan`` if none), ``replaced_lowered`` (the share of replaced targets the
+    bound lowers) and ``replaced_abs_change`` (mean ``|value - Q'(s', π'(s'))|``), with
+    ``transitions`` the number drawn and ``counterfactual`` (1.0 or 0.0).
     """
     hook = hcg_hook(trainer)
     if hook.index.is_empty:
         raise ValueError("the HCG index is empty: restore the run with load_run(..., rebuild_index=True)")
-    n = moving_n = replaced_n = replaced_moving = 0
-    change = 0.0
-    for _ in range(batches):
-        td = trainer.replay_buffer.sample()
-        terms = trainer.loss.bound_terms(td)
-        moving = (td.get(("next", "achieved_goal")) - td.get("achieved_goal")).norm(dim=-1) > tol
-        replaced = terms["replaced"]
-        n += replaced.numel()
-        moving_n += int(moving.sum())
-        replaced_n += int(replaced.sum())
-        replaced_moving += int((replaced & moving).sum())
-        change += float((terms["value"] - terms["q_policy"])[replaced].sum())
+    n = moving_n = replaced_n = replaced_moving = lowered = 0
+    change = abs_change = 0.0
+    was = trainer.loss.use_bound
+    if counterfactual:
+        trainer.loss.use_bound = True
+    try:
+        for _ in range(batches):
+            td = trainer.replay_buffer.sample()
+            terms = trainer.loss.bound_terms(td)
+            moving = (td.get(("next", "achieved_goal")) - td.get("achieved_goal")).norm(dim=-1) > tol
+            replaced = terms["replaced"]
+            n += replaced.numel()
+            moving_n += int(moving.sum())
+            replaced_n += int(replaced.sum())
+            replaced_moving += int((replaced & moving).sum())
+            delta = (terms["value"] - terms["q_policy"])[replaced]
+            change += float(delta.sum())
+            abs_change += float(delta.abs().sum())
+            lowered += int((delta < 0).sum())
+    finally:
+        trainer.loss.use_bound = was
     return {
         "transitions": float(n),
+        "counterfactual": float(counterfactual),
         "moving": moving_n / n,
         "replaced": replaced_n / n,
         "replaced_moving": replaced_moving / moving_n if moving_n else math.nan,
         "replaced_static": (replaced_n - replaced_moving) / (n - moving_n) if n > moving_n else math.nan,
         "replaced_change": change / replaced_n if replaced_n else math.nan,
+        "replaced_lowered": lowered / replaced_n if replaced_n else math.nan,
+        "replaced_abs_change": abs_change / replaced_n if replaced_n else math.nan,
     }
 
 
