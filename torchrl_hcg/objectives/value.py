@@ -203,7 +203,9 @@ class HCGValueEstimator(ClippedTD0Estimator):
             diagnostics; the other calls return the next value unchanged, and their
             diagnostics are NaN (``hcg/replaced_fraction`` 0), which a ``nanmean`` over a
             cycle skips. The targets are the same for every value (no random number is
-            drawn there); ``1`` (the default) computes them on every call. With the bound on
+            drawn there); ``1`` (the default) computes them on every call. The call count is
+            not checkpointed: a resumed run diagnoses other steps (same targets), and a cycle
+            with fewer than ``diagnose_every`` steps may log NaN diagnostics. With the bound on
             the terms are needed on every call, so it must be 1.
         bound_values: where Eq. 6's bound is computed: ``"unfamiliar"`` (default) only for the
             next states it can act on, so ``Q'(s^i, g^i, a^i)`` is computed for their neighbours
