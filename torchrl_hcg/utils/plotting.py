@@ -74,6 +74,11 @@ def run_folder(root: str | os.PathLike, task: str, method: str, seed: int) -> Pa
     return Path(root) / task / method / f"seed{seed}"
 
 
+def _as_roots(root: str | os.PathLike | Sequence[str | os.PathLike]) -> list[Path]:
+    """One run root or several, as a list of paths."""
+    return [Path(root)] if isinstance(root, (str, os.PathLike)) else [Path(r) for r in root]
+
+
 def load_runs(
     root: str | os.PathLike | Sequence[str | os.PathLike], seeds: Sequence[int] | None = None
 ) -> dict[tuple[str, str], list[list[dict]]]:
@@ -85,12 +90,12 @@ def load_runs(
     Raises:
         ValueError: the same run under two roots.
     """
-    roots = [root] if isinstance(root, (str, os.PathLike)) else list(root)
+    roots = _as_roots(root)
     runs: dict[tuple[str, str], list[list[dict]]] = {}
     keep = None if seeds is None else {f"seed{k}" for k in seeds}
     seen: dict[tuple[str, str, str], Path] = {}
     for r in roots:
-        for path in sorted(Path(r).glob("*/*/*/metrics.jsonl")):
+        for path in sorted(r.glob("*/*/*/metrics.jsonl")):
             task, method, seed = path.parts[-4], path.parts[-3], path.parts[-2]
             if keep is not None and seed not in keep:
                 continue
@@ -239,10 +244,6 @@ def _config_value(run_dir: Path, key: str):
     return OmegaConf.select(cfg, key)
 
 
-def _roots_text(root) -> str:
-    return str(root) if isinstance(root, (str, os.PathLike)) else " ".join(str(r) for r in root)
-
-
 def ablation_runs(
     root: str | os.PathLike | Sequence[str | os.PathLike],
     key: str,
@@ -270,7 +271,7 @@ def ablation_runs(
         >>> list(ablation_runs(root, "hcg.lipschitz"))
         [('T', 'hcg lipschitz=1'), ('T', 'hcg lipschitz=20'), ('T', 'her')]
     """
-    roots = [Path(root)] if isinstance(root, (str, os.PathLike)) else [Path(r) for r in root]
+    roots = _as_roots(root)
     runs = load_runs(roots) if runs is None else runs
     short = key.split(".")[-1]
     found: list[tuple[tuple, tuple[str, str], list[list[dict]]]] = []
@@ -329,7 +330,7 @@ def plot_ablation(
         selected = ablation_runs(root, key, base=base, references=references, runs=runs)
         if not selected:
             raise ValueError(
-                f"no ablation runs for {key!r} under {_roots_text(root)}: "
+                f"no ablation runs for {key!r} under {' '.join(map(str, _as_roots(root)))}: "
                 f"expected folders <task>/{base},{key}=<value>/seed<k>"
             )
         per_key[key] = selected
