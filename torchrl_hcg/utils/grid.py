@@ -377,14 +377,24 @@ def _quote(path: os.PathLike | str) -> str:
 
 
 def run_command(run: GridRun, recipe: str | os.PathLike, overrides: Sequence[str] = ()) -> list[str]:
-    """The recipe command of one run: fresh, or ``resume=`` when a checkpoint exists."""
+    """The recipe command of one run: fresh, or ``resume=`` when a checkpoint exists.
+
+    A resume repeats the run's own fields (task, replay kind, seed, variant overrides), which
+    the recipe accepts as unchanged: without them a preset among ``overrides`` that sets one
+    of them (``preset=mrl`` sets ``replay.kind=her``) would be refused as a change of the run.
+
+    Examples:
+        >>> run = GridRun("T", "hcg,hcg.lower_bound=false", 0, Path("g/T/x/seed0"), "hcg", ("hcg.lower_bound=false",))
+        >>> run_command(run, "r.py", ["preset=mrl"])[2:]
+        ['env.name=T', 'replay.kind=hcg', 'seed=0', 'hcg.lower_bound=false', "logger.run_dir='g/T/x/seed0'", 'preset=mrl', 'logger.progress=false']
+    """
     cmd = [sys.executable, str(recipe)]
     if run.resumable:
         cmd.append(f"resume={_quote(run.run_dir)}")
-    else:
-        cmd += [f"env.name={run.task}", f"replay.kind={run.kind}", f"seed={run.seed}",
-                f"logger.run_dir={_quote(run.run_dir)}", *run.overrides]
-    return cmd + [*overrides, "logger.progress=false"]
+    own = [f"env.name={run.task}", f"replay.kind={run.kind}", f"seed={run.seed}", *run.overrides]
+    if not run.resumable:
+        own.append(f"logger.run_dir={_quote(run.run_dir)}")
+    return cmd + own + [*overrides, "logger.progress=false"]
 
 
 _ABS_PATH = re.compile(r"(?<![\w.~])/(?:[\w.,=+@-]+/)*[\w.,=+@-]+")
