@@ -440,13 +440,14 @@ def test_resume_command_of_a_preset_run_of_another_method_is_accepted(tmp_path):
 
     from torchrl_hcg.trainers.checkpoint import CheckpointDir
     from torchrl_hcg.trainers.run import resolve_run
-    from torchrl_hcg.utils.grid import GridRun, run_command
+    from torchrl_hcg.utils.grid import run_command
 
     def cfg_of(overrides):
         with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
             return compose("ddpg_hcg", overrides=list(overrides))
 
-    (run,) = plan_grid(tmp_path, ["FetchPush-v4"], ["hcg"], [1], vary={"hcg.lower_bound": ["false"]}, variants_only=True)
+    (run,) = plan_grid(tmp_path, ["FetchPush-v4"], ["hcg"], [1], vary={"hcg.lower_bound": ["false"]},
+                       variants_only=True)
     user = ["preset=mrl", "threads=1", "trainer.batch_size=2000"]
     fresh = run_command(run, "r.py", user)[2:]
     assert "replay.kind=hcg" in fresh and "hcg.lower_bound=false" in fresh

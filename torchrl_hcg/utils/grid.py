@@ -385,8 +385,10 @@ def run_command(run: GridRun, recipe: str | os.PathLike, overrides: Sequence[str
 
     Examples:
         >>> run = GridRun("T", "hcg,hcg.lower_bound=false", 0, Path("g/T/x/seed0"), "hcg", ("hcg.lower_bound=false",))
-        >>> run_command(run, "r.py", ["preset=mrl"])[2:]
-        ['env.name=T', 'replay.kind=hcg', 'seed=0', 'hcg.lower_bound=false', "logger.run_dir='g/T/x/seed0'", 'preset=mrl', 'logger.progress=false']
+        >>> run_command(run, "r.py", ["preset=mrl"])[2:6]
+        ['env.name=T', 'replay.kind=hcg', 'seed=0', 'hcg.lower_bound=false']
+        >>> run_command(run, "r.py", ["preset=mrl"])[6:]
+        ["logger.run_dir='g/T/x/seed0'", 'preset=mrl', 'logger.progress=false']
     """
     cmd = [sys.executable, str(recipe)]
     if run.resumable:
