@@ -1,7 +1,7 @@
 seed: 1
 device: cpu
 threads: 1
-resume: null
+resume: hcg,hcg.lower_bound=false/seed1
 overwrite: false
 env:
   name: FetchPush-v4
