@@ -1,6 +1,7 @@
 """Synthetic episodes whose values encode where they came from."""
 import subprocess
 import sys
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -10,6 +11,17 @@ from tensordict import TensorDict
 #: run) starting a script that imports torch took more than the 120 s once used here
 #: (docs/lab-notes.md §16), so the guard is generous.
 SUBPROCESS_TIMEOUT = 900
+
+#: the recipe's hydra config folder
+RECIPE_CONFIG = str(Path(__file__).resolve().parents[1] / "recipes" / "config")
+
+
+def recipe_config(*overrides: str):
+    """The recipe's config composed from ``overrides``, as ``python recipes/ddpg_hcg.py`` composes it."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=RECIPE_CONFIG, version_base=None):
+        return compose("ddpg_hcg", overrides=list(overrides))
 
 
 def coded_episodes(episode_ids, horizon: int, goal_dim: int = 2) -> TensorDict:

@@ -435,23 +435,19 @@ def test_resume_command_of_a_preset_run_of_another_method_is_accepted(tmp_path):
     """preset=mrl sets replay.kind=her: the grid's resume of an HCG run under that preset
     repeats the run's own fields, so the recipe accepts it (before, it refused the resume:
     'replay.kind: her (from preset=mrl) (the run has hcg)')."""
-    from hydra import compose, initialize_config_dir
+    from helpers import recipe_config
     from omegaconf import OmegaConf
 
     from torchrl_hcg.trainers.checkpoint import CheckpointDir
     from torchrl_hcg.trainers.run import resolve_run
     from torchrl_hcg.utils.grid import run_command
 
-    def cfg_of(overrides):
-        with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
-            return compose("ddpg_hcg", overrides=list(overrides))
-
     (run,) = plan_grid(tmp_path, ["FetchPush-v4"], ["hcg"], [1], vary={"hcg.lower_bound": ["false"]},
                        variants_only=True)
     user = ["preset=mrl", "threads=1", "trainer.batch_size=2000"]
     fresh = run_command(run, "r.py", user)[2:]
     assert "replay.kind=hcg" in fresh and "hcg.lower_bound=false" in fresh
-    saved = cfg_of(fresh)
+    saved = recipe_config(*fresh)
     run.run_dir.mkdir(parents=True)
     OmegaConf.save(saved, run.run_dir / "config.yaml", resolve=True)
     CheckpointDir(run.run_dir).save(lambda gen: (gen / "trainer.pt").write_bytes(b"x"), {"epoch": 1})
@@ -459,11 +455,11 @@ def test_resume_command_of_a_preset_run_of_another_method_is_accepted(tmp_path):
 
     again = run_command(run, "r.py", user)[2:]
     assert again[0] == f"resume='{run.run_dir}'" and "replay.kind=hcg" in again
-    cfg, run_dir = resolve_run(cfg_of(again), cli_overrides=again)
+    cfg, run_dir = resolve_run(recipe_config(*again), cli_overrides=again)
     assert run_dir == run.run_dir and cfg.replay.kind == "hcg" and cfg.hcg.lower_bound is False
     assert cfg.trainer.batch_size == 2000 and cfg.model.layer_norm is True
 
     # the bare resume plus the preset, as the grid sent it before, is still refused, naming the field
     bare = [again[0], *user]
     with pytest.raises(ValueError, match=r"replay\.kind: her \(from preset=mrl\) \(the run has hcg\)"):
-        resolve_run(cfg_of(bare), cli_overrides=bare)
+        resolve_run(recipe_config(*bare), cli_overrides=bare)

@@ -1,18 +1,10 @@
 """resolve_run: fresh runs, resume=PATH with command-line overrides, resume=auto."""
-from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
+from helpers import recipe_config as _cfg
 from omegaconf import OmegaConf
 
 from torchrl_hcg.trainers.run import resolve_run
-
-CONFIG = str(Path(__file__).resolve().parents[1] / "recipes" / "config")
-
-
-def _cfg(*overrides):
-    with initialize_config_dir(config_dir=CONFIG, version_base=None):
-        return compose("ddpg_hcg", overrides=list(overrides))
 
 
 def _fake_run(run_dir, cfg):

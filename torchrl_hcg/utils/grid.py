@@ -390,11 +390,12 @@ def run_command(run: GridRun, recipe: str | os.PathLike, overrides: Sequence[str
         >>> run_command(run, "r.py", ["preset=mrl"])[6:]
         ["logger.run_dir='g/T/x/seed0'", 'preset=mrl', 'logger.progress=false']
     """
+    resumable = run.resumable  # read once: a checkpoint written in between must not drop both paths
     cmd = [sys.executable, str(recipe)]
-    if run.resumable:
+    if resumable:
         cmd.append(f"resume={_quote(run.run_dir)}")
     own = [f"env.name={run.task}", f"replay.kind={run.kind}", f"seed={run.seed}", *run.overrides]
-    if not run.resumable:
+    if not resumable:
         own.append(f"logger.run_dir={_quote(run.run_dir)}")
     return cmd + own + [*overrides, "logger.progress=false"]
 
